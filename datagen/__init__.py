@@ -1,0 +1,1 @@
+"""datagen: scene configs -> Mitsuba polarised spectral renders -> BOP + polarimetric datasets."""

@@ -1,0 +1,1 @@
+"""eval: ADD, ADD-S, recall, AUC, normal-angle metrics and mask IoU on BOP-format files."""

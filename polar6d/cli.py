@@ -1,0 +1,72 @@
+"""The ``polar6d`` console script. Each subcommand lives next to the code it runs and is imported lazily,
+so ``polar6d --help`` is instant and a broken optional part does not take the others down.
+
+A subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int`` (the exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "generate": ("datagen.cli_generate", "render a dataset (BOP + polarimetric) from a scene config"),
+    "preview": ("datagen.preview", "write contact sheets (S0, DoLP, AoLP, normals, NOCS, masks, priors)"),
+    "ingest": ("datagen.ingest", "convert real polarisation captures into the dataset layout"),
+    "pretrain": ("training.cli_pretrain", "supervised teacher (PPP-Net) pretraining on synthetic data"),
+    "finetune": ("training.cli_finetune", "self-supervised student fine-tuning on real captures (S2P3)"),
+    "evaluate": ("eval.cli", "score a BOP results CSV: ADD, ADD-S, recall, AUC, normal metrics"),
+    "predict": ("training.cli_predict", "run a checkpoint on a dataset split and write a BOP results CSV"),
+    "demo": ("polar6d.demo", "generate the demo dataset and its previews"),
+}
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed without a traceback, exit code 2."""
+
+
+def _load(name: str):
+    module, _ = SUBCOMMANDS[name]
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name and module.startswith(e.name):
+            raise UserError(f"'polar6d {name}' is not available in this build ({module} missing)") from e
+        raise
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="polar6d", description=__doc__.splitlines()[0])
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"polar6d {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == selected:
+            _load(name).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    try:
+        parser = build_parser(selected if selected in SUBCOMMANDS else None)
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 0
+        return int(_load(args.command).run(args) or 0)
+    except UserError as e:
+        print(f"polar6d: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("polar6d: interrupted (rerun the same command to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""numpy / torch dispatch: every formula is written once, in torch.
+
+numpy arrays in -> numpy arrays out (computed through zero-copy torch views), torch tensors in ->
+torch tensors out with autograd intact. Integer inputs are promoted to float64 (numpy) or the
+default float dtype (torch).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+ArrayLike = Any  # np.ndarray | torch.Tensor | float
+
+
+def is_torch(*xs: ArrayLike) -> bool:
+    return any(isinstance(x, torch.Tensor) for x in xs)
+
+
+def _float_dtype(xs: tuple) -> torch.dtype:
+    for x in xs:
+        if isinstance(x, torch.Tensor) and x.is_floating_point():
+            return x.dtype
+    for x in xs:
+        if isinstance(x, np.ndarray) and np.issubdtype(x.dtype, np.floating) and x.dtype != np.float16:
+            return torch.float64 if x.dtype == np.float64 else torch.float32
+    return torch.float64 if not is_torch(*xs) else torch.get_default_dtype()
+
+
+def _device(xs: tuple) -> torch.device:
+    for x in xs:
+        if isinstance(x, torch.Tensor):
+            return x.device
+    return torch.device("cpu")
+
+
+def to_torch(*xs: ArrayLike) -> tuple[torch.Tensor, ...]:
+    """Convert all inputs to tensors of one floating dtype and device (the first float input's)."""
+    dtype, device = _float_dtype(xs), _device(xs)
+    out = []
+    for x in xs:
+        if isinstance(x, torch.Tensor):
+            out.append(x.to(dtype=dtype, device=device))
+        else:
+            a = np.asarray(x)
+            if not a.flags.writeable:
+                a = a.copy()
+            out.append(torch.as_tensor(a, device=device).to(dtype))
+    return tuple(out)
+
+
+def from_torch(t: Any, as_numpy: bool) -> Any:
+    """Convert a result (tensor, tuple or NamedTuple of tensors) back to numpy when asked."""
+    if not as_numpy:
+        return t
+    if isinstance(t, torch.Tensor):
+        return t.detach().cpu().numpy()
+    if isinstance(t, tuple):
+        vals = [from_torch(v, True) for v in t]
+        return type(t)(*vals) if hasattr(t, "_fields") else tuple(vals)
+    return t
+
+
+def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """sqrt with a zero (not infinite) gradient at 0 and 0 for negative inputs."""
+    pos = x > 0
+    return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
+def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined."""
+    nz = (x * x + y * y) > 0
+    one = torch.ones_like(x)
+    return torch.where(nz, torch.atan2(torch.where(nz, y, 0 * y), torch.where(nz, x, one)), torch.zeros_like(x))
+
+
+def check_eta(eta: torch.Tensor, name: str = "eta") -> None:
+    if not bool(torch.isfinite(eta).all()):
+        raise ValueError(f"{name} must be finite")
+    if bool((eta <= 1).any()):
+        raise ValueError(f"{name} must be > 1 (a refractive index relative to air); got min {float(eta.min()):g}")

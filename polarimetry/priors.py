@@ -1,0 +1,131 @@
+"""The three physical normal priors (n_d, n_s1, n_s2) and the inverted physical model.
+
+Both live in each pixel's ray frame (``frames.py``), so the same geometry feeds the network inputs,
+the render validation and the self-supervised physics loss.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from ._backend import ArrayLike, check_eta, from_torch, is_torch, safe_atan2, to_torch
+from .fresnel import rho_diffuse_from_cos, rho_specular_from_cos, zenith_diffuse, zenith_specular
+from .frames import angles_from_normal, frames_for, normal_from_angles
+from .stokes import _component_axis, aolp, dolp
+
+__all__ = ["normal_priors", "inverse_model", "InverseModel"]
+
+
+def normal_priors(
+    S: ArrayLike,
+    eta: ArrayLike,
+    K: ArrayLike | None = None,
+    axis: int = 0,
+    eps: float = 1e-8,
+    *,
+    return_valid: bool = False,
+):
+    """Physical normal priors from a linear Stokes image (PPP-Net / the paper's Sec. 3).
+
+    The diffuse prior takes azimuth = AoLP and zenith theta_d; the two specular priors take azimuth
+    AoLP - 90 deg and zenith theta_s1 (below Brewster) or theta_s2 (above). The azimuth keeps its pi
+    ambiguity. Where the DoLP exceeds what diffuse reflection allows, theta_d is clamped to 90 deg.
+
+    Args:
+        S: Stokes image with (S0, S1, S2[, S3]) on ``axis``; the last two remaining dims are (H, W).
+        eta: real refractive index (> 1): scalar, or broadcastable against (..., H, W).
+        K: intrinsics (3, 3) or (..., 3, 3) of this image (pixel centres at integer coordinates);
+            None for the orthographic approximation (every ray along +z).
+        eps: S0 <= eps is treated as no signal.
+        return_valid: also return a mask, False where S0 <= eps, S is non-finite or DoLP > 1.
+
+    Returns:
+        (n_d, n_s1, n_s2) unit normals, OpenCV camera frame, facing the camera [, valid].
+
+    Shape:
+        S (..., 3, ..., H, W) -> each normal (..., H, W, 3); valid (..., H, W).
+    """
+    as_np = not is_torch(S, eta, K)
+    St, e = to_torch(S, eta)
+    check_eta(e)
+    ax = _component_axis(St, axis, (3, 4), "S")
+    St = St.movedim(ax, 0)
+    if St.ndim < 3:
+        raise ValueError(f"S: expected an image (component axis + H, W), got shape {tuple(St.shape)}")
+    H, W = St.shape[-2:]
+    Kt = None
+    if K is not None:
+        (Kt,) = to_torch(K)
+        if Kt.shape[-2:] != (3, 3):
+            raise ValueError(f"K: expected (..., 3, 3), got shape {tuple(Kt.shape)}")
+    rho, ok = dolp(St, 0, eps, return_valid=True)
+    phi = aolp(St, 0)
+    theta_d = zenith_diffuse(rho, e)
+    theta_s1, theta_s2 = zenith_specular(rho, e)
+    fr = frames_for(Kt, H, W, St.dtype, St.device)
+    n_d = normal_from_angles(theta_d, phi, fr)
+    alpha_s = phi - 0.5 * math.pi
+    n_s1 = normal_from_angles(theta_s1, alpha_s, fr)
+    n_s2 = normal_from_angles(theta_s2, alpha_s, fr)
+    out = (n_d, n_s1, n_s2, ok) if return_valid else (n_d, n_s1, n_s2)
+    return from_torch(out, as_np)
+
+
+class InverseModel(NamedTuple):
+    """Polarisation predicted from normals: diffuse / specular DoP and AoLP (radians in [0, pi))."""
+
+    rho_d: torch.Tensor
+    rho_s: torch.Tensor
+    aolp_d: torch.Tensor
+    aolp_s: torch.Tensor
+
+
+def inverse_model(
+    normals: ArrayLike, eta: ArrayLike, K: ArrayLike | None = None, eps: float = 1e-8, *, return_valid=False
+):
+    """The inverted physical model: normal map (+ ray frames) -> predicted DoP and AoLP.
+
+    theta_v comes from cos(theta) = -n . d and sin^2 = 1 - cos^2 (no arccos), so gradients stay
+    finite at fronto-parallel pixels (n = -d). Pixels whose normal is ~0 (background) or faces away
+    from the camera get cos(theta) = 0 and are flagged invalid.
+
+    Args:
+        normals: camera-frame normals, channels-last; need not be exactly unit length.
+        eta: real refractive index (> 1), broadcastable against (..., H, W).
+        K: intrinsics (3, 3) or (..., 3, 3); None for orthographic rays (+z).
+        eps: normals shorter than this are invalid.
+
+    Returns:
+        InverseModel(rho_d, rho_s, aolp_d, aolp_s) [, valid].
+
+    Shape:
+        normals (..., H, W, 3) -> each field (..., H, W).
+    """
+    as_np = not is_torch(normals, eta, K)
+    n, e = to_torch(normals, eta)
+    check_eta(e)
+    if n.ndim < 3 or n.shape[-1] != 3:
+        raise ValueError(f"normals: expected (..., H, W, 3), got shape {tuple(n.shape)}")
+    H, W = n.shape[-3], n.shape[-2]
+    Kt = None
+    if K is not None:
+        (Kt,) = to_torch(K)
+    fr = frames_for(Kt, H, W, n.dtype, n.device)
+    norm2 = (n * n).sum(-1, keepdim=True)
+    has_n = norm2 > eps * eps
+    n_unit = torch.where(has_n, n / torch.sqrt(torch.where(has_n, norm2, torch.ones_like(norm2))), 0 * n)
+    cos_t, nx, ny = angles_from_normal(n_unit, fr)
+    valid = has_n[..., 0] & (cos_t > 0)
+    cos_t = cos_t.clamp(0.0, 1.0)
+    rho_d = rho_diffuse_from_cos(cos_t, e)
+    rho_s = rho_specular_from_cos(cos_t, e)
+    alpha = safe_atan2(ny, nx)
+    aolp_d = torch.remainder(alpha, math.pi)
+    aolp_s = torch.remainder(alpha + 0.5 * math.pi, math.pi)
+    res = InverseModel(rho_d, rho_s, aolp_d, aolp_s)
+    if return_valid:
+        return from_torch((res, valid), as_np)
+    return from_torch(res, as_np)

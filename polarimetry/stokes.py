@@ -1,0 +1,153 @@
+"""Linear Stokes parameters from polariser images and back, DoLP and AoLP.
+
+Convention (docs: README "Conventions"): the polariser angle phi is measured from the ray frame's
+x axis towards its y axis (image right -> image down on the optical axis) and
+I(phi) = 1/2 (S0 + S1 cos 2phi + S2 sin 2phi); AoLP = 1/2 atan2(S2, S1) mod pi; DoLP = |S12| / S0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from ._backend import ArrayLike, from_torch, is_torch, safe_atan2, safe_sqrt, to_torch
+
+__all__ = ["stokes_from_intensities", "intensities_from_stokes", "dolp", "aolp", "analyser_matrix"]
+
+
+def _check_angles(angles_deg: Sequence[float]) -> np.ndarray:
+    a = np.asarray(angles_deg, dtype=np.float64).reshape(-1)
+    if a.size < 3:
+        raise ValueError(f"angles_deg: need at least 3 polariser angles, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("angles_deg: angles must be finite")
+    wrapped = np.mod(a, 180.0)
+    diff = np.abs(wrapped[:, None] - wrapped[None, :])
+    diff = np.minimum(diff, 180.0 - diff)
+    np.fill_diagonal(diff, np.inf)
+    if np.any(diff < 1e-6):
+        raise ValueError(f"angles_deg: repeated polariser angles (mod 180 deg) in {a.tolist()}")
+    return a
+
+
+def analyser_matrix(angles_deg: Sequence[float]) -> np.ndarray:
+    """Rows (1/2, 1/2 cos 2phi, 1/2 sin 2phi): intensities = A @ (S0, S1, S2).
+
+    Shape:
+        (N, 3) float64 for N angles.
+    """
+    phi = np.deg2rad(_check_angles(angles_deg))
+    return 0.5 * np.stack([np.ones_like(phi), np.cos(2 * phi), np.sin(2 * phi)], axis=1)
+
+
+def _component_axis(x: torch.Tensor, axis: int, size: int | Sequence[int], name: str) -> int:
+    if x.ndim == 0:
+        raise ValueError(f"{name}: expected an array with a component axis, got a scalar")
+    ax = axis % x.ndim if -x.ndim <= axis < x.ndim else None
+    if ax is None:
+        raise ValueError(f"{name}: axis {axis} out of range for shape {tuple(x.shape)}")
+    sizes = (size,) if isinstance(size, int) else tuple(size)
+    if x.shape[ax] not in sizes:
+        raise ValueError(f"{name}: axis {axis} has size {x.shape[ax]}, expected {' or '.join(map(str, sizes))}")
+    return ax
+
+
+def stokes_from_intensities(
+    I: ArrayLike, angles_deg: Sequence[float], axis: int = 0, *, return_valid: bool = False
+):
+    """Least-squares linear Stokes vector from N >= 3 polariser images.
+
+    Args:
+        I: intensities, the N polariser images stacked on ``axis`` in the order of ``angles_deg``.
+        angles_deg: polariser angles in degrees (distinct mod 180).
+        axis: the angle axis of ``I`` and the Stokes axis of the result.
+        return_valid: also return a mask, False where any intensity is non-finite or negative.
+
+    Returns:
+        S with (S0, S1, S2) on ``axis``; non-finite inputs give S = 0 there.
+
+    Shape:
+        I (..., N, ...) -> S (..., 3, ...), valid (...) without the component axis.
+    """
+    A = analyser_matrix(angles_deg)
+    pinv = np.linalg.pinv(A)  # (3, N): exact for well-posed angle sets
+    as_np = not is_torch(I)
+    (It,) = to_torch(I)
+    ax = _component_axis(It, axis, A.shape[0], "I")
+    finite = torch.isfinite(It)
+    valid = (finite & (It >= 0)).all(dim=ax)
+    It = torch.where(finite, It, torch.zeros_like(It))
+    P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
+    S = torch.tensordot(P, It.movedim(ax, 0), dims=1).movedim(0, ax)
+    return from_torch((S, valid) if return_valid else S, as_np)
+
+
+def intensities_from_stokes(S: ArrayLike, angles_deg: Sequence[float], axis: int = 0):
+    """Forward model I(phi) = 1/2 (S0 + S1 cos 2phi + S2 sin 2phi) of an ideal linear analyser.
+
+    S3 (if present on ``axis``) does not reach a linear analyser and is ignored.
+
+    Shape:
+        S (..., 3 or 4, ...) -> I (..., N, ...).
+    """
+    A = analyser_matrix(angles_deg)
+    as_np = not is_torch(S)
+    (St,) = to_torch(S)
+    ax = _component_axis(St, axis, (3, 4), "S")
+    M = torch.as_tensor(A, dtype=St.dtype, device=St.device)
+    I = torch.tensordot(M, St.movedim(ax, 0)[:3], dims=1).movedim(0, ax)
+    return from_torch(I, as_np)
+
+
+def _split(S: torch.Tensor, axis: int, name: str = "S"):
+    ax = _component_axis(S, axis, (3, 4), name)
+    Sm = S.movedim(ax, 0)
+    return Sm[0], Sm[1], Sm[2]
+
+
+def dolp(S: ArrayLike, axis: int = 0, eps: float = 1e-8, *, return_valid: bool = False):
+    """Degree of linear polarisation sqrt(S1^2 + S2^2) / S0.
+
+    Args:
+        eps: S0 <= eps (dark pixels) is invalid and gives 0.
+        return_valid: also return a mask, False where S0 <= eps, S is non-finite or DoLP > 1.
+
+    Shape:
+        S (..., 3 or 4, ...) -> (...) without the component axis.
+    """
+    as_np = not is_torch(S)
+    (St,) = to_torch(S)
+    s0, s1, s2 = _split(St, axis)
+    finite = torch.isfinite(s0) & torch.isfinite(s1) & torch.isfinite(s2)
+    ok = finite & (s0 > eps)
+    zero = torch.zeros_like(s0)
+    r = safe_sqrt(torch.where(ok, s1 * s1 + s2 * s2, zero))
+    rho = torch.where(ok, r / torch.where(ok, s0, torch.ones_like(s0)), zero)
+    if return_valid:
+        return from_torch((rho, ok & (rho <= 1.0)), as_np)
+    return from_torch(rho, as_np)
+
+
+def aolp(S: ArrayLike, axis: int = 0, *, return_valid: bool = False):
+    """Angle of linear polarisation 1/2 atan2(S2, S1) in radians, in [0, pi).
+
+    Args:
+        return_valid: also return a mask, False where S1 = S2 = 0 (undefined) or S is non-finite.
+
+    Shape:
+        S (..., 3 or 4, ...) -> (...) without the component axis.
+    """
+    as_np = not is_torch(S)
+    (St,) = to_torch(S)
+    _, s1, s2 = _split(St, axis)
+    finite = torch.isfinite(s1) & torch.isfinite(s2)
+    zero = torch.zeros_like(s1)
+    s1f, s2f = torch.where(finite, s1, zero), torch.where(finite, s2, zero)
+    phi = torch.remainder(0.5 * safe_atan2(s2f, s1f), math.pi)
+    phi = torch.where(phi >= math.pi, phi - math.pi, phi)  # remainder can round up to pi in float32
+    if return_valid:
+        return from_torch((phi, finite & ((s1f * s1f + s2f * s2f) > 0)), as_np)
+    return from_torch(phi, as_np)

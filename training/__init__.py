@@ -1,0 +1,1 @@
+"""training: data pipeline, PPP-Net teacher, student, losses, differentiable rendering, train loops."""
