@@ -4,6 +4,7 @@ numpy arrays or torch tensors in -> the same kind out; any leading dims; float32
 autograd through torch. Conventions: see the README's "Conventions" section.
 """
 
+from .frames import RayFrames, ray_frames
 from .fresnel import (
     brewster_angle,
     rho_diffuse,
@@ -12,7 +13,6 @@ from .fresnel import (
     zenith_diffuse,
     zenith_specular,
 )
-from .frames import RayFrames, ray_frames
 from .priors import InverseModel, inverse_model, normal_priors
 from .stokes import aolp, dolp, intensities_from_stokes, stokes_from_intensities
 

@@ -73,11 +73,15 @@ def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined."""
     nz = (x * x + y * y) > 0
     one = torch.ones_like(x)
-    return torch.where(nz, torch.atan2(torch.where(nz, y, 0 * y), torch.where(nz, x, one)), torch.zeros_like(x))
+    return torch.where(
+        nz, torch.atan2(torch.where(nz, y, 0 * y), torch.where(nz, x, one)), torch.zeros_like(x)
+    )
 
 
 def check_eta(eta: torch.Tensor, name: str = "eta") -> None:
     if not bool(torch.isfinite(eta).all()):
         raise ValueError(f"{name} must be finite")
     if bool((eta <= 1).any()):
-        raise ValueError(f"{name} must be > 1 (a refractive index relative to air); got min {float(eta.min()):g}")
+        raise ValueError(
+            f"{name} must be > 1 (a refractive index relative to air); got min {float(eta.min()):g}"
+        )

@@ -80,7 +80,11 @@ def ray_frames(K: ArrayLike, height: int, width: int) -> RayFrames:
 
 
 def normal_from_angles(theta: torch.Tensor, alpha: torch.Tensor, frames: RayFrames) -> torch.Tensor:
-    """n = cos(a) sin(t) x_r + sin(a) sin(t) y_r - cos(t) d, facing the camera. (..., H, W) -> (..., H, W, 3)."""
+    """n = cos(a) sin(t) x_r + sin(a) sin(t) y_r - cos(t) d, facing the camera.
+
+    Shape:
+        theta, alpha (..., H, W) -> (..., H, W, 3).
+    """
     st = torch.sin(theta)[..., None]
     return (
         (torch.cos(alpha)[..., None] * st) * frames.x

@@ -12,8 +12,8 @@ from typing import NamedTuple
 import torch
 
 from ._backend import ArrayLike, check_eta, from_torch, is_torch, safe_atan2, to_torch
-from .fresnel import rho_diffuse_from_cos, rho_specular_from_cos, zenith_diffuse, zenith_specular
 from .frames import angles_from_normal, frames_for, normal_from_angles
+from .fresnel import rho_diffuse_from_cos, rho_specular_from_cos, zenith_diffuse, zenith_specular
 from .stokes import _component_axis, aolp, dolp
 
 __all__ = ["normal_priors", "inverse_model", "InverseModel"]

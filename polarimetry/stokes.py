@@ -51,7 +51,9 @@ def _component_axis(x: torch.Tensor, axis: int, size: int | Sequence[int], name:
         raise ValueError(f"{name}: axis {axis} out of range for shape {tuple(x.shape)}")
     sizes = (size,) if isinstance(size, int) else tuple(size)
     if x.shape[ax] not in sizes:
-        raise ValueError(f"{name}: axis {axis} has size {x.shape[ax]}, expected {' or '.join(map(str, sizes))}")
+        raise ValueError(
+            f"{name}: axis {axis} has size {x.shape[ax]}, expected {' or '.join(map(str, sizes))}"
+        )
     return ax
 
 
