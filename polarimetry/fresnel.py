@@ -106,6 +106,47 @@ def _clean_rho(rho: torch.Tensor, upper: torch.Tensor | float):
     return r, valid
 
 
+def zenith_diffuse_sincos(r: torch.Tensor, e: torch.Tensor):
+    """(sin theta_d, cos theta_d) of a clamped diffuse DoP (torch only, no trigonometry).
+
+    tan theta = e sin(delta) / (e cos(delta) - 1) and |(e sin, e cos - 1)| = sqrt(e^2 + 1 - 2 e cos).
+    """
+    cos_d = torch.sqrt((1.0 - r) / (1.0 + r))
+    sin_d = safe_sqrt(2.0 * r / (1.0 + r))
+    y, x = e * sin_d, (e * cos_d - 1.0).clamp_min(0.0)
+    norm = torch.sqrt(y * y + x * x)
+    return y / norm, x / norm
+
+
+def zenith_specular_sincos(r: torch.Tensor, e: torch.Tensor):
+    """((sin, cos) of theta_s1, (sin, cos) of theta_s2) of a clamped specular DoP (torch only)."""
+    e2 = e * e
+    q = r / (1.0 + safe_sqrt(1.0 - r * r))  # tan(i) tan(t) below Brewster; 1/q above
+    # below Brewster: s1 = 2 q e2 / den1,  1 - s1 = 4 e2 / ((sqrt(D1) + q (e2 - 1)) den1)
+    sqrt_d1 = torch.sqrt(q * q * (e2 - 1.0) ** 2 + 4.0 * e2)
+    den1 = q * (1.0 + e2) + sqrt_d1
+    s1 = 2.0 * q * e2 / den1
+    c1 = 4.0 * e2 / ((sqrt_d1 + q * (e2 - 1.0)) * den1)
+    # above Brewster (q -> 1/q): s2 = 2 e2 / den2,  1 - s2 = 4 e2 q^2 / ((sqrt(D2) + e2 - 1) den2)
+    sqrt_d2 = torch.sqrt((e2 - 1.0) ** 2 + 4.0 * e2 * q * q)
+    den2 = (1.0 + e2) + sqrt_d2
+    s2 = 2.0 * e2 / den2
+    c2 = 4.0 * e2 * q * q / ((sqrt_d2 + e2 - 1.0) * den2)
+    return (safe_sqrt(s1), safe_sqrt(c1)), (safe_sqrt(s2), safe_sqrt(c2))
+
+
+def clean_rho_diffuse(rho: torch.Tensor, e: torch.Tensor):
+    """Broadcast, clamp into [0, rho_d_max(e)] (NaN -> 0) and flag out-of-range values."""
+    r, e = torch.broadcast_tensors(rho, e)
+    return (*_clean_rho(r, _rho_diffuse_max(e)), e)
+
+
+def clean_rho_specular(rho: torch.Tensor, e: torch.Tensor):
+    """Broadcast, clamp into [0, 1] (NaN -> 0) and flag out-of-range values."""
+    r, e = torch.broadcast_tensors(rho, e)
+    return (*_clean_rho(r, 1.0), e)
+
+
 def zenith_diffuse(rho: ArrayLike, eta: ArrayLike, *, return_valid: bool = False):
     """Zenith angle theta_d in [0, pi/2] whose diffuse DoP is ``rho``.
 
@@ -118,16 +159,10 @@ def zenith_diffuse(rho: ArrayLike, eta: ArrayLike, *, return_valid: bool = False
     as_np = not is_torch(rho, eta)
     r, e = to_torch(rho, eta)
     check_eta(e)
-    r, e = torch.broadcast_tensors(r, e)
-    r, valid = _clean_rho(r, _rho_diffuse_max(e))
-    cos_d = torch.sqrt((1.0 - r) / (1.0 + r))
-    sin_d = safe_sqrt(2.0 * r / (1.0 + r))
-    theta = torch.atan2(e * sin_d, (e * cos_d - 1.0).clamp_min(0.0))
+    r, valid, e = clean_rho_diffuse(r, e)
+    sin_t, cos_t = zenith_diffuse_sincos(r, e)
+    theta = torch.atan2(sin_t, cos_t)
     return from_torch((theta, valid) if return_valid else theta, as_np)
-
-
-def _theta_from_sin2(s: torch.Tensor, one_minus_s: torch.Tensor) -> torch.Tensor:
-    return torch.atan2(safe_sqrt(s), safe_sqrt(one_minus_s))
 
 
 def zenith_specular(rho: ArrayLike, eta: ArrayLike, *, return_valid: bool = False):
@@ -142,20 +177,8 @@ def zenith_specular(rho: ArrayLike, eta: ArrayLike, *, return_valid: bool = Fals
     as_np = not is_torch(rho, eta)
     r, e = to_torch(rho, eta)
     check_eta(e)
-    r, e = torch.broadcast_tensors(r, e)
-    r, valid = _clean_rho(r, 1.0)
-    e2 = e * e
-    q = r / (1.0 + safe_sqrt(1.0 - r * r))  # tan(i) tan(t) below Brewster; 1/q above
-    # below Brewster: s1 = 2 q e2 / den1,  1 - s1 = 4 e2 / ((sqrt(D1) + q (e2 - 1)) den1)
-    sqrt_d1 = torch.sqrt(q * q * (e2 - 1.0) ** 2 + 4.0 * e2)
-    den1 = q * (1.0 + e2) + sqrt_d1
-    s1 = 2.0 * q * e2 / den1
-    c1 = 4.0 * e2 / ((sqrt_d1 + q * (e2 - 1.0)) * den1)
-    # above Brewster (q -> 1/q): s2 = 2 e2 / den2,  1 - s2 = 4 e2 q^2 / ((sqrt(D2) + e2 - 1) den2)
-    sqrt_d2 = torch.sqrt((e2 - 1.0) ** 2 + 4.0 * e2 * q * q)
-    den2 = (1.0 + e2) + sqrt_d2
-    s2 = 2.0 * e2 / den2
-    c2 = 4.0 * e2 * q * q / ((sqrt_d2 + e2 - 1.0) * den2)
-    t1, t2 = _theta_from_sin2(s1, c1), _theta_from_sin2(s2, c2)
+    r, valid, e = clean_rho_specular(r, e)
+    (sin1, cos1), (sin2, cos2) = zenith_specular_sincos(r, e)
+    t1, t2 = torch.atan2(sin1, cos1), torch.atan2(sin2, cos2)
     out = (t1, t2, valid) if return_valid else (t1, t2)
     return from_torch(out, as_np)

@@ -12,9 +12,16 @@ from typing import NamedTuple
 import torch
 
 from ._backend import ArrayLike, check_eta, from_torch, is_torch, safe_atan2, to_torch
-from .frames import angles_from_normal, frames_for, normal_from_angles
-from .fresnel import rho_diffuse_from_cos, rho_specular_from_cos, zenith_diffuse, zenith_specular
-from .stokes import _component_axis, aolp, dolp
+from .frames import RayFrames, angles_from_normal, frames_for
+from .fresnel import (
+    clean_rho_diffuse,
+    clean_rho_specular,
+    rho_diffuse_from_cos,
+    rho_specular_from_cos,
+    zenith_diffuse_sincos,
+    zenith_specular_sincos,
+)
+from .stokes import _component_axis, aolp_cos_sin, dolp
 
 __all__ = ["normal_priors", "inverse_model", "InverseModel"]
 
@@ -62,16 +69,26 @@ def normal_priors(
         if Kt.shape[-2:] != (3, 3):
             raise ValueError(f"K: expected (..., 3, 3), got shape {tuple(Kt.shape)}")
     rho, ok = dolp(St, 0, eps, return_valid=True)
-    phi = aolp(St, 0)
-    theta_d = zenith_diffuse(rho, e)
-    theta_s1, theta_s2 = zenith_specular(rho, e)
+    # azimuth as (cos, sin) and zeniths as (sin, cos): algebraic, no trigonometry on the hot path
+    cos_phi, sin_phi = aolp_cos_sin(torch.where(ok, St[1], 0 * St[1]), torch.where(ok, St[2], 0 * St[2]))
     fr = frames_for(Kt, H, W, St.dtype, St.device)
-    n_d = normal_from_angles(theta_d, phi, fr)
-    alpha_s = phi - 0.5 * math.pi
-    n_s1 = normal_from_angles(theta_s1, alpha_s, fr)
-    n_s2 = normal_from_angles(theta_s2, alpha_s, fr)
+    r_d, _, e_d = clean_rho_diffuse(rho, e)
+    r_s, _, e_s = clean_rho_specular(rho, e)
+    n_d = _compose(*zenith_diffuse_sincos(r_d, e_d), cos_phi, sin_phi, fr)
+    (sin1, cos1), (sin2, cos2) = zenith_specular_sincos(r_s, e_s)
+    # specular azimuth = AoLP - 90 deg: (cos, sin) -> (sin, -cos)
+    n_s1 = _compose(sin1, cos1, sin_phi, -cos_phi, fr)
+    n_s2 = _compose(sin2, cos2, sin_phi, -cos_phi, fr)
     out = (n_d, n_s1, n_s2, ok) if return_valid else (n_d, n_s1, n_s2)
     return from_torch(out, as_np)
+
+
+def _compose(sin_t, cos_t, cos_a, sin_a, fr: RayFrames) -> torch.Tensor:
+    """n = cos(a) sin(t) x_r + sin(a) sin(t) y_r - cos(t) d from sines and cosines. (...) -> (..., 3)."""
+    coeffs = torch.stack([cos_a * sin_t, sin_a * sin_t, -cos_t], dim=-1)
+    if fr.d.ndim == 1:  # one frame for all pixels (orthographic): a single small matmul
+        return coeffs @ torch.stack([fr.x, fr.y, fr.d])
+    return coeffs[..., 0:1] * fr.x + coeffs[..., 1:2] * fr.y + coeffs[..., 2:3] * fr.d
 
 
 class InverseModel(NamedTuple):

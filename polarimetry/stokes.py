@@ -15,7 +15,14 @@ import torch
 
 from ._backend import ArrayLike, from_torch, is_torch, safe_atan2, safe_sqrt, to_torch
 
-__all__ = ["stokes_from_intensities", "intensities_from_stokes", "dolp", "aolp", "analyser_matrix"]
+__all__ = [
+    "stokes_from_intensities",
+    "intensities_from_stokes",
+    "dolp",
+    "aolp",
+    "analyser_matrix",
+    "aolp_cos_sin",
+]
 
 
 def _check_angles(angles_deg: Sequence[float]) -> np.ndarray:
@@ -83,7 +90,7 @@ def stokes_from_intensities(
     valid = (finite & (It >= 0)).all(dim=ax)
     It = torch.where(finite, It, torch.zeros_like(It))
     P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
-    S = torch.tensordot(P, It.movedim(ax, 0), dims=1).movedim(0, ax)
+    S = torch.tensordot(P, It.movedim(ax, 0), dims=1).movedim(0, ax).contiguous()
     return from_torch((S, valid) if return_valid else S, as_np)
 
 
@@ -100,7 +107,7 @@ def intensities_from_stokes(S: ArrayLike, angles_deg: Sequence[float], axis: int
     (St,) = to_torch(S)
     ax = _component_axis(St, axis, (3, 4), "S")
     M = torch.as_tensor(A, dtype=St.dtype, device=St.device)
-    I = torch.tensordot(M, St.movedim(ax, 0)[:3], dims=1).movedim(0, ax)
+    I = torch.tensordot(M, St.movedim(ax, 0)[:3], dims=1).movedim(0, ax).contiguous()
     return from_torch(I, as_np)
 
 
@@ -153,3 +160,15 @@ def aolp(S: ArrayLike, axis: int = 0, *, return_valid: bool = False):
     if return_valid:
         return from_torch((phi, finite & ((s1f * s1f + s2f * s2f) > 0)), as_np)
     return from_torch(phi, as_np)
+
+
+def aolp_cos_sin(s1: torch.Tensor, s2: torch.Tensor):
+    """(cos AoLP, sin AoLP) straight from S1, S2 (torch only; no trigonometry, finite gradients).
+
+    With AoLP in [0, pi): sin >= 0, and cos >= 0 exactly when S2 >= 0. Unpolarised pixels get AoLP 0.
+    """
+    r = safe_sqrt(s1 * s1 + s2 * s2)
+    has = r > 0
+    c2 = torch.where(has, s1 / torch.where(has, r, torch.ones_like(r)), torch.ones_like(r))
+    sign = torch.where(s2 >= 0, torch.ones_like(s2), -torch.ones_like(s2))
+    return sign * safe_sqrt(0.5 * (1.0 + c2)), safe_sqrt(0.5 * (1.0 - c2))
