@@ -1,0 +1,96 @@
+"""Checkpoints that load with ``torch.load(path, weights_only=True)``: tensors and plain Python only.
+
+Contents: ``format``, ``config`` (``config.to_dict``), ``model``, ``optimizer``, ``scaler`` (or None),
+``step``, ``epoch``, ``epoch_step`` (batches of the current epoch already consumed: the sampler
+position), ``best`` (best validation score so far), ``rng`` ({"torch": ByteTensor, "cuda": [..]}).
+Written to a temporary file beside the target and renamed, so an interrupted save never leaves a
+half-written checkpoint.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from datagen.layout import atomic_write_with
+
+FORMAT = "polar6d-teacher-v1"
+# model-config keys that change the architecture: a checkpoint with other values cannot be loaded
+ARCH_KEYS = (
+    "backbone",
+    "stages",
+    "input_size",
+    "output_size",
+    "modality",
+    "use_normals",
+    "num_classes",
+    "stem_channels",
+    "fused_channels",
+    "decoder_channels",
+    "norm",
+    "pnp_channels",
+    "pnp_fc",
+)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, corrupt, or does not match the requested model."""
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
+    """Atomically write ``state`` (plus the format tag) to ``path``."""
+    state = {"format": FORMAT, **state}
+    atomic_write_with(path, lambda tmp: torch.save(state, tmp), suffix=".tmp")
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load with weights_only=True; any failure becomes a CheckpointError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
+        raise CheckpointError(f"{path}: corrupt or unreadable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        got = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(
+            f"{path}: not a polar6d teacher checkpoint (format {got!r}, expected {FORMAT!r})"
+        )
+    for key in ("config", "model", "step"):
+        if key not in state:
+            raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
+    return state
+
+
+def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:
+    """Raise CheckpointError naming every architecture key (and the preset) that differs."""
+    diffs = []
+    if ckpt_config.get("preset") != config.get("preset"):
+        diffs.append(
+            f"preset: checkpoint {ckpt_config.get('preset')!r} vs requested {config.get('preset')!r}"
+        )
+    cm, m = ckpt_config.get("model", {}), config.get("model", {})
+    for k in ARCH_KEYS:
+        if cm.get(k) != m.get(k):
+            diffs.append(f"model.{k}: checkpoint {cm.get(k)!r} vs requested {m.get(k)!r}")
+    if diffs:
+        raise CheckpointError(f"{path}: checkpoint does not match the requested model: " + "; ".join(diffs))
+
+
+def rng_state() -> dict[str, Any]:
+    """The global torch RNG states (CPU, and CUDA when initialised) as tensors."""
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,61 @@
+"""``polar6d predict``: run a teacher checkpoint on a dataset split; write the BOP results CSV and,
+beside it, the ROI npz (``{csv_stem}_roi.npz``: predicted normals and mask per estimate)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--checkpoint", required=True, type=Path, help="teacher checkpoint (RUN/checkpoints/best.pt)"
+    )
+    p.add_argument("--data", required=True, type=Path, help="dataset folder")
+    p.add_argument("--split", default="test", help="split to predict (default: test)")
+    p.add_argument("--out", required=True, type=Path, help="results CSV (BOP format; t in mm)")
+    boxes = p.add_mutually_exclusive_group(required=True)
+    boxes.add_argument("--gt-boxes", action="store_true", help="crop around the visible GT boxes")
+    boxes.add_argument(
+        "--detections",
+        type=Path,
+        help="BOP detections JSON ([{scene_id, image_id, category_id, bbox, score}])",
+    )
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to run the network")
+    p.add_argument("--batch-size", type=int, default=16, help="crops per forward pass")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from polar6d.cli import UserError
+
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+    from .predict import predict
+
+    if args.batch_size < 1:
+        raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError("--device cuda: no GPU is available")
+    if not (args.data / args.split).is_dir():
+        raise UserError(f"{args.data / args.split}: split '{args.split}' not found")
+    try:
+        n = predict(
+            args.checkpoint,
+            args.data,
+            args.split,
+            args.out,
+            detections=args.detections,
+            device=args.device,
+            batch_size=args.batch_size,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
+    except (CheckpointError, ConfigError, FileNotFoundError, ValueError) as e:
+        raise UserError(str(e)) from e
+    print(f"predict: {n} estimates -> {args.out}")
+    return 0

@@ -1,0 +1,129 @@
+"""``polar6d pretrain``: supervised teacher (PPP-Net) training on a synthetic dataset.
+
+Multi-GPU / multi-process: launch the same command under torchrun, e.g.
+``torchrun --nproc_per_node=2 --standalone -m polar6d pretrain --data D --out RUN ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .config import PRESETS, ConfigError, LossConfig, ModelConfig, OptimConfig, TrainConfig, field_help
+
+# flag -> (config key, type); help texts come from the config field docstrings
+_FLAGS = {
+    "--modality": ("model.modality", str),
+    "--max-steps": ("train.max_steps", int),
+    "--epochs": ("train.epochs", int),
+    "--batch-size": ("train.batch_size", int),
+    "--workers": ("train.workers", int),
+    "--device": ("train.device", str),
+    "--seed": ("train.seed", int),
+    "--lr": ("optim.lr", float),
+    "--threads": ("train.threads", int),
+}
+_SECTIONS = {"model": ModelConfig, "loss": LossConfig, "optim": OptimConfig, "train": TrainConfig}
+
+
+def _help(key: str) -> str:
+    section, name = key.split(".")
+    return field_help(_SECTIONS[section]).get(name, "")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, type=Path, help="dataset folder (BOP + polarimetric layout)")
+    p.add_argument(
+        "--out", required=True, type=Path, help="run folder (config.json, metrics.jsonl, tb/, checkpoints/)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default=None,
+        help="config preset (default cpu-small; on --resume: the run's)",
+    )
+    for flag, (key, typ) in _FLAGS.items():
+        kw = {"choices": ["cpu", "cuda", "auto"]} if flag == "--device" else {}
+        if flag == "--modality":
+            kw = {"choices": ["rgb", "polrgb", "polrgb+phyn"]}
+        p.add_argument(flag, type=typ, default=None, help=_help(key), **kw)
+    p.add_argument(
+        "--no-normals", action="store_true", help="switch the normals off: " + _help("model.use_normals")
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=JSON",
+        help="any other config field, e.g. --set model.stages=3 --set loss.w_rot=2 (keys: config.json)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _overrides(args) -> dict:
+    ov = {}
+    for flag, (key, _) in _FLAGS.items():
+        v = getattr(args, flag[2:].replace("-", "_"))
+        if v is not None:
+            ov[key] = v
+    if args.no_normals:
+        ov["model.use_normals"] = False
+    for item in args.set:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item}: expected SECTION.KEY=VALUE")
+        try:
+            ov[key.strip()] = json.loads(val)
+        except json.JSONDecodeError:
+            ov[key.strip()] = val
+    return ov
+
+
+def build_config(args):
+    """The run's config: the preset (or, on --resume, the checkpoint's config) + command-line overrides."""
+    from .checkpoint import load_checkpoint
+    from .config import from_dict, resolve, to_dict
+
+    ov = _overrides(args)
+    if args.resume:
+        ckpt = load_checkpoint(args.out / "checkpoints" / "last.pt")
+        base = to_dict(from_dict(ckpt["config"]))
+        if args.preset is not None:
+            base["preset"] = args.preset  # a different preset is reported as a mismatch by the trainer
+        for key, v in ov.items():
+            section, _, name = key.partition(".")
+            if section not in base or not isinstance(base[section], dict) or name not in base[section]:
+                raise ConfigError(f"{key}: unknown config key")
+            base[section][name] = v
+        return from_dict(base)
+    return resolve(args.preset or "cpu-small", ov)
+
+
+def run(args) -> int:
+    from polar6d.cli import UserError
+
+    from .checkpoint import CheckpointError
+    from .losses import NonFiniteLossError
+    from .trainer import Trainer
+
+    try:
+        cfg = build_config(args)
+        trainer = Trainer(cfg, args.data, args.out, resume=args.resume, progress=not args.no_progress)
+        summary = trainer.fit()
+    except (ConfigError, CheckpointError, NonFiniteLossError, FileNotFoundError) as e:
+        raise UserError(str(e)) from e
+    except ValueError as e:  # dataset / device problems raised with the field or file named
+        raise UserError(str(e)) from e
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
+    if trainer.dist.main:
+        print(
+            f"pretrain: {summary['step']} steps, epoch {summary['epoch']}, best {summary['best']}; "
+            f"run in {args.out}"
+        )
+    return 0

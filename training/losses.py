@@ -1,0 +1,145 @@
+"""Supervised teacher losses (PPP-Net / GDR-Net): L = L_R + L_center + L_z + L_mask + L_xyz + L_normal.
+
+Every term is computed per sample (shape (B,)) and then averaged, so a non-finite value can be traced
+to the samples that produced it: ``check_finite`` raises ``NonFiniteLossError`` naming the term, the
+step and their (scene_id, im_id, gt_id).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .config import LossConfig
+from .pose import rot6d_to_matrix
+
+TERMS = ("rot", "center", "z", "mask", "xyz", "normal")
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term was NaN/inf: ``term``, ``step`` and ``samples`` ((scene_id, im_id, gt_id)) say where."""
+
+    def __init__(self, term: str, step: int, samples: list[tuple[int, int, int]]):
+        self.term, self.step, self.samples = term, step, samples
+        ids = ", ".join(f"(scene {s}, im {i}, gt {g})" for s, i, g in samples)
+        super().__init__(f"loss term '{term}' is not finite at step {step} for samples {ids}")
+
+
+def point_matching_loss(
+    R_pred: torch.Tensor,
+    R_gt: torch.Tensor,
+    points_m: torch.Tensor,
+    extent_m: torch.Tensor,
+    sym_R: torch.Tensor | None = None,
+    sym_count: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Symmetry-aware rotation-only point matching, per sample.
+
+    L = min_k mean_x || R_gt S_k x - R_pred x ||_1 / max(extent), over the object symmetries S_k
+    (identity first; only the first sym_count[b] are real, the rest padding).
+
+    Shape: R_pred, R_gt (B, 3, 3), points_m (B, P, 3), extent_m (B, 3), sym_R (B, S, 3, 3),
+    sym_count (B,) -> (B,).
+    """
+    if sym_R is None:
+        sym_R = torch.eye(3, dtype=R_gt.dtype, device=R_gt.device).expand(R_gt.shape[0], 1, 3, 3)
+    S = sym_R.shape[1]
+    if sym_count is None:
+        sym_count = torch.full((R_gt.shape[0],), S, device=R_gt.device)
+    pts = points_m.to(R_pred.dtype)
+    p_pred = pts @ R_pred.transpose(-1, -2)  # (B, P, 3)
+    R_eq = R_gt.unsqueeze(1).to(R_pred.dtype) @ sym_R.to(R_pred.dtype)  # (B, S, 3, 3)
+    p_gt = pts.unsqueeze(1) @ R_eq.transpose(-1, -2)  # (B, S, P, 3)
+    d = (p_gt - p_pred.unsqueeze(1)).abs().sum(-1).mean(-1)  # (B, S)
+    pad = torch.arange(S, device=d.device)[None] >= sym_count.to(d.device)[:, None]
+    d = d.masked_fill(pad, float("inf"))
+    return d.min(1).values / extent_m.to(d.dtype).max(-1).values
+
+
+def center_loss(site_pred: torch.Tensor, site_gt: torch.Tensor) -> torch.Tensor:
+    """|dx - dx_hat| + |dy - dy_hat|. Shape: (B, 3), (B, 3) -> (B,)."""
+    return (site_pred[:, :2] - site_gt[:, :2]).abs().sum(-1)
+
+
+def z_loss(site_pred: torch.Tensor, site_gt: torch.Tensor) -> torch.Tensor:
+    """|z_ratio - z_ratio_hat|. Shape: (B, 3), (B, 3) -> (B,)."""
+    return (site_pred[:, 2] - site_gt[:, 2]).abs()
+
+
+def mask_loss(mask_pred: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
+    """Mean L1 over pixels. Shape: (B, 1, O, O), (B, 1, O, O) -> (B,)."""
+    return (mask_pred - mask_gt).abs().flatten(1).mean(1)
+
+
+def xyz_loss(nocs_pred: torch.Tensor, nocs_gt: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
+    """Masked L1 on NOCS: sum over pixels of M * ||nocs - nocs_hat||_1, divided by the mask area.
+
+    Shape: (B, 3, O, O), (B, 3, O, O), (B, 1, O, O) -> (B,). A sample with an empty mask gives 0.
+    """
+    m = mask_gt.to(nocs_pred.dtype)
+    num = (m * (nocs_pred - nocs_gt).abs()).sum((1, 2, 3))
+    return num / m.sum((1, 2, 3)).clamp_min(1.0)
+
+
+def normal_loss(n_pred: torch.Tensor, n_gt: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
+    """Mean of 1 - <n, n_hat> over GT-mask pixels (unit vectors). Shape: (B,3,O,O) x2, (B,1,O,O) -> (B,)."""
+    m = mask_gt.to(n_pred.dtype)[:, 0]
+    cos = (n_pred * n_gt).sum(1)
+    return (m * (1.0 - cos)).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
+
+
+def teacher_losses(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], use_normals: bool
+) -> dict[str, torch.Tensor]:
+    """All per-sample loss terms of the teacher (unweighted). Rotations compared allocentrically.
+
+    Returns {term: (B,)} for the names in TERMS (``normal`` only when use_normals).
+    """
+    f32 = torch.float32
+    R_pred = rot6d_to_matrix(out["rot6d"].to(f32))
+    R_gt = rot6d_to_matrix(batch["rot6d_allo"].to(f32))
+    site_pred, site_gt = out["site"].to(f32), batch["site"].to(f32)
+    mask_gt = batch["mask_visib"].to(f32)
+    terms = {
+        "rot": point_matching_loss(
+            R_pred,
+            R_gt,
+            batch["model_points_m"],
+            batch["extent_m"],
+            batch.get("sym_R"),
+            batch.get("sym_count"),
+        ),
+        "center": center_loss(site_pred, site_gt),
+        "z": z_loss(site_pred, site_gt),
+        "mask": mask_loss(out["mask"].to(f32), mask_gt),
+        "xyz": xyz_loss(out["nocs"].to(f32), batch["nocs"].to(f32), mask_gt),
+    }
+    if use_normals:
+        terms["normal"] = normal_loss(out["normals"].to(f32), batch["normals"].to(f32), mask_gt)
+    return terms
+
+
+def sample_ids(batch: dict, idx) -> list[tuple[int, int, int]]:
+    """(scene_id, im_id, gt_id) of the given sample indices."""
+    return [(int(batch["scene_id"][i]), int(batch["im_id"][i]), int(batch["gt_id"][i])) for i in idx]
+
+
+def check_finite(terms: dict[str, torch.Tensor], step: int, batch: dict) -> None:
+    """Raise NonFiniteLossError for the first term with a non-finite per-sample value."""
+    for name, v in terms.items():
+        bad = ~torch.isfinite(v.detach())
+        if bad.any():
+            idx = (
+                torch.nonzero(bad.reshape(-1)).reshape(-1).tolist()
+                if v.dim()
+                else range(len(batch["scene_id"]))
+            )
+            raise NonFiniteLossError(name, step, sample_ids(batch, idx))
+
+
+def total_loss(
+    terms: dict[str, torch.Tensor], cfg: LossConfig
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Weighted sum of the batch means; also returns the (unweighted) batch mean of each term."""
+    means = {k: v.mean() for k, v in terms.items()}
+    total = sum(getattr(cfg, f"w_{k}") * v for k, v in means.items())
+    return total, means

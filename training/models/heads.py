@@ -1,0 +1,115 @@
+"""Decoder (skip-connected upsampling -> mask, NOCS, normals) and the Patch-PnP pose head.
+
+Class awareness: every head has ``num_classes`` groups of output channels and ``select_class`` keeps
+the group of each sample's ``obj_index`` (GDR-Net's class-aware heads). A class embedding would share
+more, but per-class channels keep one-object training identical to PPP-Net's one-model-per-object
+setup and cost only a few output channels.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from ..config import _groups
+
+
+def norm2d(kind: str, c: int) -> nn.Module:
+    """BatchNorm2d or GroupNorm (group count from ``config._groups``)."""
+    return nn.BatchNorm2d(c) if kind == "batch" else nn.GroupNorm(_groups(c), c)
+
+
+def conv_block(cin: int, cout: int, norm: str, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False), norm2d(norm, cout), nn.ReLU(inplace=True)
+    )
+
+
+def select_class(x: torch.Tensor, obj_index: torch.Tensor, per_class: int) -> torch.Tensor:
+    """Keep each sample's class group of channels.
+
+    Shape: x (B, C*per_class, ...), obj_index (B,) -> (B, per_class, ...).
+    """
+    B = x.shape[0]
+    x = x.reshape(B, -1, per_class, *x.shape[2:])
+    return x[torch.arange(B, device=x.device), obj_index.long()]
+
+
+class Decoder(nn.Module):
+    """Upsample the deepest feature x2 per level, concatenating each encoder skip, down to stride 4.
+
+    Shape: feats list of (B, C_i, R/2**(i+2), R/2**(i+2)), shallow first -> (B, decoder_channels, R/4, R/4).
+    """
+
+    def __init__(self, in_channels: list[int], channels: int, norm: str):
+        super().__init__()
+        self.bottom = conv_block(in_channels[-1], channels, norm)
+        self.ups = nn.ModuleList(
+            nn.Sequential(conv_block(channels + c, channels, norm), conv_block(channels, channels, norm))
+            for c in reversed(in_channels[:-1])
+        )
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        x = self.bottom(feats[-1])
+        for up, skip in zip(self.ups, reversed(feats[:-1]), strict=True):
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = up(torch.cat([x, skip], 1))
+        return x
+
+
+class GeometryHead(nn.Module):
+    """Decoder features -> mask logits (1), NOCS in [0, 1] (3), unit normals (3, optional), per class.
+
+    Shape: x (B, C, O, O), obj_index (B,) -> dict mask_logit (B,1,O,O), mask (B,1,O,O), nocs (B,3,O,O)
+    [, normals (B,3,O,O)].
+    """
+
+    def __init__(self, channels: int, num_classes: int, use_normals: bool, norm: str):
+        super().__init__()
+        self.per_class = 1 + 3 + (3 if use_normals else 0)
+        self.use_normals = use_normals
+        self.conv = conv_block(channels, channels, norm)
+        self.out = nn.Conv2d(channels, num_classes * self.per_class, 1)
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> dict[str, torch.Tensor]:
+        y = select_class(self.out(self.conv(x)), obj_index, self.per_class)
+        out = {"mask_logit": y[:, :1], "mask": torch.sigmoid(y[:, :1]), "nocs": torch.sigmoid(y[:, 1:4])}
+        if self.use_normals:
+            # eps keeps the direction of near-zero outputs defined instead of dividing by zero
+            out["normals"] = F.normalize(y[:, 4:7].float(), dim=1, eps=1e-6).to(y.dtype)
+        return out
+
+
+class PatchPnP(nn.Module):
+    """GDR-Net's learnable PnP: geometry maps -> allocentric rot6d + SITE (dx, dy, z-ratio).
+
+    3 x [conv 3x3 stride 2, GroupNorm, ReLU] -> flatten -> FC -> FC -> per-class rot6d (6) and SITE (3).
+    Shape: x (B, C_in, O, O), obj_index (B,) -> rot6d (B, 6), site (B, 3).
+    """
+
+    def __init__(self, in_channels: int, out_size: int, channels: int, fc: tuple[int, int], num_classes: int):
+        super().__init__()
+        layers, c = [], in_channels
+        for _ in range(3):
+            layers += [nn.Conv2d(c, channels, 3, 2, 1, bias=False), nn.GroupNorm(_groups(channels), channels)]
+            layers += [nn.ReLU(inplace=True)]
+            c = channels
+        self.convs = nn.Sequential(*layers)
+        side = out_size
+        for _ in range(3):
+            side = (side + 1) // 2
+        self.fc = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(channels * side * side, fc[0]),
+            nn.LeakyReLU(0.1, inplace=True),
+            nn.Linear(fc[0], fc[1]),
+            nn.LeakyReLU(0.1, inplace=True),
+        )
+        self.num_classes = num_classes
+        self.fc_rot = nn.Linear(fc[1], 6 * num_classes)
+        self.fc_site = nn.Linear(fc[1], 3 * num_classes)
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.fc(self.convs(x))
+        return select_class(self.fc_rot(h), obj_index, 6), select_class(self.fc_site(h), obj_index, 3)

@@ -1,0 +1,185 @@
+"""PPP-Net teacher: polarimetric fusion stem, one or two ResNet encoders, a skip decoder and Patch-PnP.
+
+    pol (4 x RGB) --shared 3x3--> concat --1x1--> (+ AoLP, DoLP) --3x3--> ResNet A --+
+    priors (3 x normal + valid) --shared 3x3--> concat --1x1--> ResNet B ----------------+ (only polrgb+phyn)
+                                                                                         |  concat per level
+    decoder (skips) -> mask, NOCS, normals at R/4 -> [(nocs - 0.5) * extent, coords2d, normals] -> Patch-PnP
+                                                                      -> rot6d (allocentric), SITE (dx, dy, z)
+
+For ``rgb`` the encoder sees S0 only (no fusion stem); the second encoder exists only with priors.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torchvision
+from torch import nn
+
+from ..config import ModelConfig
+from .heads import Decoder, GeometryHead, PatchPnP, conv_block, norm2d
+
+_STAGE_CHANNELS = [64, 128, 256, 512]
+
+
+class SharedBranchStem(nn.Module):
+    """One 3x3 conv shared by all branches (polariser angles or priors), then concat and a 1x1 mix.
+
+    Shape: x (B, N, C, R, R) -> (B, out, R, R).
+    """
+
+    def __init__(self, n_branches: int, cin: int, stem: int, out: int, norm: str):
+        super().__init__()
+        self.shared = conv_block(cin, stem, norm)
+        self.mix = nn.Sequential(
+            nn.Conv2d(n_branches * stem, out, 1, bias=False), norm2d(norm, out), nn.ReLU(True)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, N = x.shape[:2]
+        y = self.shared(x.flatten(0, 1))
+        return self.mix(y.reshape(B, N * y.shape[1], *y.shape[2:]))
+
+
+class PolStem(nn.Module):
+    """Four polariser RGB crops (shared conv) fused with AoLP (cos 2φ, sin 2φ) and DoLP.
+
+    Shape: pol (B, 4, 3, R, R), aolp (B, 2, R, R), dolp (B, 1, R, R) -> (B, out, R, R).
+    """
+
+    def __init__(self, stem: int, out: int, norm: str):
+        super().__init__()
+        self.angles = SharedBranchStem(4, 3, stem, out, norm)
+        self.fuse = conv_block(out + 3, out, norm)
+
+    def forward(self, pol, aolp, dolp):
+        return self.fuse(torch.cat([self.angles(pol), aolp, dolp], 1))
+
+
+class ResNetEncoder(nn.Module):
+    """torchvision ResNet (weights=None) truncated to ``stages`` layers, with a new first conv.
+
+    Shape: x (B, cin, R, R) -> list of (B, C_i, R/2**(i+2), R/2**(i+2)) for i < stages.
+    """
+
+    def __init__(self, backbone: str, stages: int, cin: int, norm: str):
+        super().__init__()
+        norm_layer = nn.BatchNorm2d if norm == "batch" else (lambda c: norm2d("group", c))
+        net = getattr(torchvision.models, backbone)(weights=None, norm_layer=norm_layer)
+        net.conv1 = nn.Conv2d(cin, 64, 7, 2, 3, bias=False)
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool)
+        self.layers = nn.ModuleList([net.layer1, net.layer2, net.layer3, net.layer4][:stages])
+        self.channels = _STAGE_CHANNELS[:stages]
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(x)
+        feats = []
+        for layer in self.layers:
+            x = layer(x)
+            feats.append(x)
+        return feats
+
+    def load_backbone(self, path: str | Path) -> list[str]:
+        """Initialise from a local torchvision ResNet state_dict; returns the keys left at random init.
+
+        The first conv's weights are averaged over input channels and tiled (scaled) to ``cin``.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
+        try:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise ValueError(f"model.pretrained_path: {path}: not a readable state_dict ({e})") from e
+        own = self.state_dict()
+        mapped = {}
+        for k, v in sd.items():
+            if k.startswith("fc."):
+                continue
+            name = {"conv1.weight": "stem.0.weight"}.get(k)
+            if name is None and k.startswith("bn1."):
+                name = "stem.1." + k[4:]
+            if name is None and k.startswith("layer"):
+                idx = int(k[5]) - 1
+                name = f"layers.{idx}.{k[7:]}"
+            if name not in own:
+                continue
+            if name == "stem.0.weight" and v.shape != own[name].shape:
+                cin = own[name].shape[1]
+                v = v.mean(1, keepdim=True).repeat(1, cin, 1, 1) * (v.shape[1] / cin)
+            if v.shape == own[name].shape:
+                mapped[name] = v
+        self.load_state_dict(mapped, strict=False)
+        return sorted(set(own) - set(mapped))
+
+
+class PPPNet(nn.Module):
+    """The supervised teacher. See the module docstring for the data flow.
+
+    forward(inputs, coords2d, obj_index, extent_m) with inputs a dict holding, by modality,
+    ``rgb`` (B, 3, R, R) | ``pol`` (B, 4, 3, R, R), ``aolp`` (B, 2, R, R), ``dolp`` (B, 1, R, R)
+    [+ ``priors`` (B, 9, R, R), ``valid_in`` (B, 1, R, R)].
+    Shape: coords2d (B, 2, O, O), obj_index (B,), extent_m (B, 3) ->
+    dict mask_logit / mask (B, 1, O, O), nocs (B, 3, O, O), [normals (B, 3, O, O)], rot6d (B, 6), site (B, 3).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        f = cfg.fused_channels
+        if cfg.modality == "rgb":
+            self.pol_stem = None
+            cin = 3
+        else:
+            self.pol_stem = PolStem(cfg.stem_channels, f, cfg.norm)
+            cin = f
+        self.encoder = ResNetEncoder(cfg.backbone, cfg.stages, cin, cfg.norm)
+        chans = list(self.encoder.channels)
+        if cfg.modality == "polrgb+phyn":
+            # each prior normal gets the validity mask as a 4th channel: priors are undefined off-object
+            self.prior_stem = SharedBranchStem(3, 4, cfg.stem_channels, f, cfg.norm)
+            self.prior_encoder = ResNetEncoder(cfg.backbone, cfg.stages, f, cfg.norm)
+            chans = [2 * c for c in chans]
+        else:
+            self.prior_stem = None
+            self.prior_encoder = None
+        self.decoder = Decoder(chans, cfg.decoder_channels, cfg.norm)
+        self.geometry = GeometryHead(cfg.decoder_channels, cfg.num_classes, cfg.use_normals, cfg.norm)
+        pnp_in = 3 + 2 + (3 if cfg.use_normals else 0)
+        self.pnp = PatchPnP(pnp_in, cfg.output_size, cfg.pnp_channels, tuple(cfg.pnp_fc), cfg.num_classes)
+        if cfg.pretrained_path:
+            for enc in (self.encoder, self.prior_encoder):
+                if enc is not None:
+                    enc.load_backbone(cfg.pretrained_path)
+
+    def forward(
+        self,
+        inputs: dict[str, torch.Tensor],
+        coords2d: torch.Tensor,
+        obj_index: torch.Tensor,
+        extent_m: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        if self.pol_stem is None:
+            x = inputs["rgb"]
+        else:
+            x = self.pol_stem(inputs["pol"], inputs["aolp"], inputs["dolp"])
+        feats = self.encoder(x)
+        if self.prior_encoder is not None:
+            pri = inputs["priors"]
+            B, _, H, W = pri.shape
+            valid = inputs["valid_in"].to(pri.dtype).unsqueeze(1).expand(B, 3, 1, H, W)
+            p = self.prior_stem(torch.cat([pri.reshape(B, 3, 3, H, W), valid], 2))
+            feats = [torch.cat(ab, 1) for ab in zip(feats, self.prior_encoder(p), strict=True)]
+        out = self.geometry(self.decoder(feats), obj_index)
+        xyz = (out["nocs"] - 0.5) * extent_m.to(out["nocs"].dtype)[:, :, None, None]
+        maps = [xyz, coords2d.to(xyz.dtype)] + ([out["normals"]] if self.cfg.use_normals else [])
+        out["rot6d"], out["site"] = self.pnp(torch.cat(maps, 1), obj_index)
+        return out
+
+
+def build_model(cfg: ModelConfig, seed: int = 0) -> PPPNet:
+    """Build with a seeded init that does not touch the caller's global RNG state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return PPPNet(cfg)

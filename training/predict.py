@@ -1,0 +1,170 @@
+"""Inference with a teacher checkpoint: pose decoding, ADD(-S) errors, BOP CSV + ROI npz writing.
+
+Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z-ratio; K, ROI); R_cam_obj =
+R_view(t) R_allo (``training.pose``). The CSV holds R_cam_obj row-major and t in mm; the ROI npz the
+predicted normals and mask probability resampled to 64 x 64 over the ROI square.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from eval.metrics import ad
+from eval.results import ROI_SIZE, PoseEstimate, roi_npz_path, write_bop_results, write_roi_npz
+
+from . import data as tdata
+from .checkpoint import load_checkpoint
+from .config import from_dict
+from .modalities import assemble_inputs
+from .models import build_model
+from .pose import allo_to_ego, rot6d_to_matrix, site_decode
+
+
+def decode_pose(out: dict, batch: dict, out_res: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Network outputs -> egocentric (R_cam_obj, t_cam_obj_m), float64.
+
+    Shape: out rot6d (B, 6), site (B, 3); batch K (B, 3, 3), roi_center_px (B, 2), roi_size_px (B,)
+    -> R (B, 3, 3), t_m (B, 3).
+    """
+    f64 = torch.float64
+    R_allo = rot6d_to_matrix(out["rot6d"].to(f64))
+    t_m = site_decode(
+        out["site"].to(f64),
+        batch["K"].to(f64),
+        batch["roi_center_px"].to(f64),
+        batch["roi_size_px"].to(f64),
+        out_res,
+    )
+    return allo_to_ego(R_allo, t_m), t_m
+
+
+def pose_errors(R: torch.Tensor, t_m: torch.Tensor, batch: dict) -> np.ndarray:
+    """ADD (ADD-S for objects with symmetries, sym_count > 1) in metres per sample. Shape: -> (B,)."""
+    out = []
+    for i in range(R.shape[0]):
+        pts = batch["model_points_m"][i].detach().cpu().double().numpy()
+        sym = int(batch["sym_count"][i]) > 1
+        out.append(
+            ad(
+                R[i].detach().cpu().numpy(),
+                t_m[i].detach().cpu().numpy(),
+                batch["R_cam_obj"][i].detach().cpu().double().numpy(),
+                batch["t_cam_obj_m"][i].detach().cpu().double().numpy(),
+                pts,
+                sym,
+            )
+        )
+    return np.asarray(out)
+
+
+def roi_maps(out: dict, size: int = ROI_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted normals (unit, camera frame) and mask probability resampled to size x size (bilinear).
+
+    Shape: out normals (B, 3, O, O) (zeros when the model has no normal head), mask (B, 1, O, O)
+    -> normals (B, size, size, 3) float32, mask (B, size, size) float32.
+    """
+    mask = F.interpolate(out["mask"].float(), size=(size, size), mode="bilinear", align_corners=False)
+    if "normals" in out:
+        n = F.interpolate(out["normals"].float(), size=(size, size), mode="bilinear", align_corners=False)
+        n = F.normalize(n, dim=1, eps=1e-6)
+    else:
+        n = torch.zeros(mask.shape[0], 3, size, size)
+    return n.permute(0, 2, 3, 1).cpu().numpy(), mask[:, 0].cpu().numpy()
+
+
+def load_model(checkpoint: str | Path, device: torch.device):
+    """(model in eval mode, PretrainConfig, checkpoint dict) from a checkpoint file."""
+    ckpt = load_checkpoint(checkpoint)
+    cfg = from_dict(ckpt["config"])
+    model = build_model(cfg.model)
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval(), cfg, ckpt
+
+
+@torch.no_grad()
+def predict(
+    checkpoint: str | Path,
+    data_root: str | Path,
+    split: str,
+    out_csv: str | Path,
+    detections: str | Path | None = None,
+    device: str = "cpu",
+    batch_size: int = 16,
+    workers: int = 0,
+    progress: bool = True,
+) -> int:
+    """Run a checkpoint over a split (GT boxes, or detections when given); write CSV + ROI npz.
+
+    Returns the number of estimates written. Both files are written atomically after all
+    predictions succeeded, so a failure leaves no partial output.
+    """
+    dev = torch.device(device)
+    model, cfg, _ = load_model(checkpoint, dev)
+    m = cfg.model
+    ds = tdata.PoseDataset(
+        data_root,
+        split,
+        modality=m.modality,
+        input_res=m.input_size,
+        output_res=m.output_size,
+        train=False,
+        boxes="gt" if detections is None else detections,
+    )
+    if len(ds.obj_ids) != m.num_classes:
+        raise ValueError(
+            f"{data_root}: {len(ds.obj_ids)} object models but checkpoint {checkpoint} "
+            f"was trained on {m.num_classes}"
+        )
+    loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
+    est, rois, normals, masks = [], [], [], []
+    it = loader
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(loader, desc="predict", unit="batch", dynamic_ncols=True)
+    for raw in it:
+        t0 = time.perf_counter()
+        batch = assemble_inputs(raw, m.modality, dev)
+        out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
+        R, t_m = decode_pose(out, batch, m.output_size)
+        n, mk = roi_maps(out)
+        dt = (time.perf_counter() - t0) / R.shape[0]
+        score = batch.get("score", torch.ones(R.shape[0]))
+        c, s = batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu()
+        for i in range(R.shape[0]):
+            oid = int(batch["obj_id"][i])
+            est.append(
+                PoseEstimate(
+                    int(batch["scene_id"][i]),
+                    int(batch["im_id"][i]),
+                    oid,
+                    float(score[i]),
+                    R[i].cpu().numpy(),
+                    t_m[i].cpu().numpy() * 1e3,
+                    dt,
+                )
+            )
+            half = 0.5 * float(s[i])
+            rois.append(
+                [float(c[i, 0]) - half, float(c[i, 1]) - half, float(c[i, 0]) + half, float(c[i, 1]) + half]
+            )
+            normals.append(n[i])
+            masks.append(mk[i])
+    out_csv = Path(out_csv)
+    z = np.zeros((0, ROI_SIZE, ROI_SIZE))
+    write_roi_npz(
+        roi_npz_path(out_csv),
+        [e.scene_id for e in est],
+        [e.im_id for e in est],
+        [e.obj_id for e in est],
+        np.asarray(rois, np.float32).reshape(-1, 4),
+        np.stack(normals) if normals else np.zeros((0, ROI_SIZE, ROI_SIZE, 3)),
+        np.stack(masks) if masks else z,
+    )
+    write_bop_results(out_csv, est)
+    return len(est)

@@ -1,0 +1,443 @@
+"""The supervised teacher training loop: schedule, AMP (GPU only), checkpoints, exact resume, DDP, logs.
+
+One process per device; under ``torchrun`` each rank trains on its shard of every global batch
+(``train.batch_size`` is the global batch, split evenly) and DDP averages the gradients, so with
+GroupNorm (or SyncBatchNorm on GPU) a 2-rank run takes the same steps as a 1-process run.
+Rank 0 alone writes logs and checkpoints.
+
+Exact resume: the data order is a pure function of (seed, epoch) and each sample's augmentation of
+(seed, epoch, index) (``training.data``), the lr is a pure function of the step, and the checkpoint
+holds model / optimiser / grad-scaler / RNG states plus the position inside the epoch. Resuming
+restarts the epoch's sampler at that position, so an interrupted + resumed run takes the same steps
+as an uninterrupted one.
+
+Run directory: ``config.json`` (resolved), ``metrics.jsonl`` (one line per logged step),
+``tb/`` (TensorBoard), ``checkpoints/last.pt`` and ``checkpoints/best.pt``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+
+from datagen.layout import atomic_write_bytes, read_models_info, to_json_bytes
+
+from . import data as tdata
+from .checkpoint import (
+    CheckpointError,
+    check_compatible,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from .config import OptimConfig, PretrainConfig, to_dict
+from .losses import check_finite, teacher_losses, total_loss
+from .modalities import assemble_inputs
+from .models import build_model
+from .predict import decode_pose, pose_errors
+
+
+def lr_at(step: int, total_steps: int, cfg: OptimConfig) -> float:
+    """Learning rate of optimiser step ``step`` (0-based): linear warm-up from 1 % (capped at a fifth of
+    the run) then cosine to ``final_lr_ratio`` or x ``gamma`` at each milestone fraction."""
+    warm = min(cfg.warmup_steps, total_steps // 5)
+    if step < warm:
+        return cfg.lr * (0.01 + 0.99 * step / warm)
+    if cfg.schedule == "cosine":
+        p = min(1.0, (step - warm) / max(1, total_steps - warm))
+        return cfg.lr * (cfg.final_lr_ratio + (1 - cfg.final_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))
+    return cfg.lr * cfg.gamma ** sum(step >= m * total_steps for m in cfg.milestones)
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_kind: str) -> DistInfo:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, nccl on GPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def pick_device(name: str, info: DistInfo) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("train.device: cuda requested but no GPU is available")
+        torch.cuda.set_device(info.local_rank)
+        return torch.device("cuda", info.local_rank)
+    return torch.device("cpu")
+
+
+class Trainer:
+    """Train the PPP-Net teacher on ``data_root`` into ``run_dir`` (see the module docstring).
+
+    ``stop_after``: stop (with a checkpoint) after this many optimiser steps in total without
+    changing the schedule: the test hook for an interrupted run.
+    """
+
+    def __init__(
+        self,
+        cfg: PretrainConfig,
+        data_root: str | Path,
+        run_dir: str | Path,
+        resume: bool = False,
+        stop_after: int | None = None,
+        progress: bool = True,
+    ):
+        self.data_root, self.run_dir = Path(data_root), Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.stop_after, self.progress = stop_after, progress
+        last = self.ckpt_dir / "last.pt"
+        self.resume_state = None
+        if resume:
+            if not last.is_file():
+                raise CheckpointError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
+            self.resume_state = load_checkpoint(last)
+        elif last.is_file():
+            raise CheckpointError(
+                f"{last}: run directory already has a checkpoint; pass --resume or use a new --out"
+            )
+        t = cfg.train
+        self.dist = init_distributed("cuda" if pick_device(t.device, DistInfo()).type == "cuda" else "cpu")
+        self.device = pick_device(t.device, self.dist)
+        if t.threads:
+            torch.set_num_threads(t.threads)
+        if t.batch_size % self.dist.world:
+            raise ValueError(
+                f"train.batch_size: {t.batch_size} is not divisible by the {self.dist.world} ranks"
+            )
+
+        if not (self.data_root / t.train_split).is_dir():
+            raise FileNotFoundError(
+                f"{self.data_root / t.train_split}: training split '{t.train_split}' not found"
+            )
+        ds_kw = dict(
+            modality=cfg.model.modality, input_res=cfg.model.input_size, output_res=cfg.model.output_size
+        )
+        self.train_set = tdata.PoseDataset(
+            self.data_root,
+            t.train_split,
+            train=True,
+            seed=t.seed,
+            augment=None if t.augment else _no_aug(),
+            **ds_kw,
+        )
+        cfg.model.num_classes = len(self.train_set.obj_ids)
+        self.cfg = cfg.validate()
+        if self.resume_state is not None:
+            check_compatible(last, self.resume_state["config"], to_dict(self.cfg))
+        self.val_set = None
+        if t.val_split and (self.data_root / t.val_split).is_dir():
+            self.val_set = tdata.PoseDataset(self.data_root, t.val_split, train=False, seed=t.seed, **ds_kw)
+        self.local_batch = t.batch_size // self.dist.world
+        self.steps_per_epoch = len(self.train_set) // t.batch_size
+        if self.steps_per_epoch < 1:
+            raise ValueError(
+                f"train.batch_size: {t.batch_size} exceeds the {len(self.train_set)} training samples of "
+                f"{self.data_root / t.train_split}"
+            )
+        self.total_steps = t.max_steps or t.epochs * self.steps_per_epoch
+
+        self.model = build_model(self.cfg.model, seed=t.seed).to(self.device)
+        if self.dist.world > 1 and self.device.type == "cuda" and self.cfg.model.norm == "batch":
+            self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+        self.opt = torch.optim.Adam(
+            self.model.parameters(), lr=self.cfg.optim.lr, weight_decay=self.cfg.optim.weight_decay
+        )
+        self.amp_dtype = None
+        if t.amp and self.device.type == "cuda":
+            self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.step, self.epoch, self.epoch_step, self.best = 0, 0, 0, None
+        if self.resume_state is not None:
+            self._load_state(self.resume_state)
+        self.net = self.model
+        if self.dist.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = DistributedDataParallel(self.model, device_ids=ids)
+        self.diameter_m = {k: v["diameter"] * 1e-3 for k, v in read_models_info(self.data_root).items()}
+        self.writer = None
+
+    # ------------------------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict:
+        return {
+            "config": to_dict(self.cfg),
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+            "step": self.step,
+            "epoch": self.epoch,
+            "epoch_step": self.epoch_step,
+            "total_steps": self.total_steps,
+            "best": self.best,
+            "rng": rng_state(),
+        }
+
+    def _load_state(self, s: dict) -> None:
+        path = self.ckpt_dir / "last.pt"
+        try:
+            self.model.load_state_dict(s["model"])
+            self.opt.load_state_dict(s["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise CheckpointError(f"{path}: state does not fit the model ({e})") from e
+        if s.get("scaler") and self.scaler.is_enabled():
+            self.scaler.load_state_dict(s["scaler"])
+        self.step, self.epoch, self.epoch_step = int(s["step"]), int(s["epoch"]), int(s["epoch_step"])
+        self.best = s.get("best")
+        set_rng_state(s["rng"])
+
+    def save(self, name: str) -> None:
+        if self.dist.main:
+            save_checkpoint(self.ckpt_dir / name, self.state_dict())
+
+    # ------------------------------------------------------------------------------------- loop
+
+    def _loader(self, epoch: int, start_batch: int):
+        return tdata.build_loader(
+            self.train_set,
+            batch_size=self.local_batch,
+            shuffle=True,
+            seed=self.cfg.train.seed,
+            epoch=epoch,
+            distributed=self.dist.world > 1,
+            num_workers=self.cfg.train.workers,
+            start_batch=start_batch,
+            drop_last=True,
+        )
+
+    def _autocast(self):
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast("cuda", dtype=self.amp_dtype)
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        """One optimiser step on an assembled batch; returns the (rank-local) loss means."""
+        m = self.cfg.model
+        for g in self.opt.param_groups:
+            g["lr"] = lr_at(self.step, self.total_steps, self.cfg.optim)
+        self.net.train()
+        with self._autocast():
+            out = self.net(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
+        terms = teacher_losses(out, batch, m.use_normals)
+        check_finite(terms, self.step, batch)
+        loss, means = total_loss(terms, self.cfg.loss)
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.cfg.optim.grad_clip > 0:
+            self.scaler.unscale_(self.opt)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        self.step += 1
+        return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in means.items()}}
+
+    def fit(self) -> dict:
+        """Train until total_steps (or stop_after); returns a summary {step, epoch, best, last_loss}."""
+        t = self.cfg.train
+        if self.dist.main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(self.run_dir / "config.json", to_json_bytes(to_dict(self.cfg)))
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.run_dir / "tb"))
+        bar = None
+        if self.dist.main and self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=self.total_steps, initial=self.step, desc="pretrain", unit="step", dynamic_ncols=True
+            )
+        last = {}
+        window = _Window()
+        try:
+            while self.step < self.total_steps and not self._stopped():
+                loader = self._loader(self.epoch, self.epoch_step)
+                exhausted = True
+                t_wait = time.perf_counter()
+                for raw in loader:
+                    t_got = time.perf_counter()
+                    batch = assemble_inputs(raw, self.cfg.model.modality, self.device)
+                    if self.device.type == "cuda":
+                        torch.cuda.synchronize(self.device)
+                    t_in = time.perf_counter()
+                    last = self.train_step(batch)
+                    self.epoch_step += 1
+                    if self.device.type == "cuda":
+                        torch.cuda.synchronize(self.device)
+                    t_done = time.perf_counter()
+                    window.add(
+                        t_got - t_wait, t_in - t_got, t_done - t_in, self.local_batch * self.dist.world, last
+                    )
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{last['loss']:.4f}")
+                    if self.step % t.log_every == 0 or self.step == self.total_steps:
+                        self._log(window.flush())
+                    if t.val_every and self.step % t.val_every == 0:
+                        self._validate_and_keep_best(last)
+                    if self.step % t.ckpt_every == 0:
+                        self.save("last.pt")
+                    if self.epoch_step >= self.steps_per_epoch:
+                        break  # all ranks stop at the same count, whatever the sampler's padding
+                    if self.step >= self.total_steps or self._stopped():
+                        exhausted = False
+                        break
+                    t_wait = time.perf_counter()
+                if exhausted:  # next epoch from its first batch
+                    self.epoch += 1
+                    self.epoch_step = 0
+                    if not t.val_every:
+                        self._validate_and_keep_best(last)
+        except KeyboardInterrupt:
+            self.save("last.pt")
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        self.save("last.pt")
+        if self.best is None:
+            self._validate_and_keep_best(last)
+        if self.writer is not None:
+            self.writer.close()
+        return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last}
+
+    def _stopped(self) -> bool:
+        return self.stop_after is not None and self.step >= self.stop_after
+
+    def _log(self, rec: dict) -> None:
+        if not rec:
+            return
+        if self.dist.world > 1:  # log the mean over ranks of the rank-local losses
+            keys = sorted(k for k in rec if k.startswith("loss"))
+            v = torch.tensor([rec[k] for k in keys], dtype=torch.float64)
+            dist.all_reduce(v)
+            rec.update({k: float(x) / self.dist.world for k, x in zip(keys, v.tolist(), strict=True)})
+        if not self.dist.main:
+            return
+        rec = {"step": self.step, "epoch": self.epoch, "lr": self.opt.param_groups[0]["lr"], **rec}
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(rec, sort_keys=True) + "\n")
+        for k, v in rec.items():
+            if k not in ("step", "epoch"):
+                self.writer.add_scalar(k.replace("loss_", "loss/"), v, self.step)
+        self.writer.flush()
+
+    # ------------------------------------------------------------------------------- validation
+
+    @torch.no_grad()
+    def validate(self) -> dict | None:
+        """ADD(-S) recall (< 0.1 diameter) on the val split; None without one. Rank 0 only."""
+        if self.val_set is None or len(self.val_set) == 0:
+            return None
+        loader = tdata.build_loader(
+            self.val_set, self.local_batch, shuffle=False, seed=self.cfg.train.seed, epoch=0
+        )
+        self.model.eval()
+        errs, rel = [], []
+        for raw in loader:
+            batch = assemble_inputs(raw, self.cfg.model.modality, self.device)
+            with self._autocast():
+                out = self.model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
+            R, t_m = decode_pose(out, batch, self.cfg.model.output_size)
+            e = pose_errors(R, t_m, batch)
+            errs += e.tolist()
+            rel += [err / self.diameter_m[int(o)] for err, o in zip(e, batch["obj_id"].tolist(), strict=True)]
+        rel = np.asarray(rel)
+        return {
+            "add_s_recall": float(np.mean(rel < 0.1)) if rel.size else 0.0,
+            "add_s_mean_m": float(np.mean(errs)),
+        }
+
+    def _validate_and_keep_best(self, last: dict) -> None:
+        if not self.dist.main:
+            if self.dist.world > 1:
+                dist.barrier()
+            return
+        val = self.validate()
+        if val is not None:
+            score = val["add_s_recall"]
+            self._log_val(val)
+        else:
+            score = -last["loss"] if last else None  # higher is better
+        if score is not None and (self.best is None or score > self.best):
+            self.best = score
+            save_checkpoint(self.ckpt_dir / "best.pt", self.state_dict())
+        if self.dist.world > 1:
+            dist.barrier()
+
+    def _log_val(self, val: dict) -> None:
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(
+                json.dumps(
+                    {"step": self.step, "epoch": self.epoch, **{f"val_{k}": v for k, v in val.items()}}
+                )
+                + "\n"
+            )
+        for k, v in val.items():
+            self.writer.add_scalar(f"val/{k}", v, self.step)
+
+
+class _Window:
+    """Accumulates timings and losses between two log lines."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        self.n, self.samples, self.t_data, self.t_inputs, self.t_compute = 0, 0, 0.0, 0.0, 0.0
+        self.sums: dict[str, float] = {}
+
+    def add(self, t_data, t_inputs, t_compute, samples, losses):
+        self.n += 1
+        self.samples += samples
+        self.t_data += t_data
+        self.t_inputs += t_inputs
+        self.t_compute += t_compute
+        for k, v in losses.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+
+    def flush(self) -> dict:
+        if not self.n:
+            return {}
+        total = self.t_data + self.t_inputs + self.t_compute
+        rec = {("loss" if k == "loss" else f"loss_{k}"): v / self.n for k, v in self.sums.items()}
+        rec.update(
+            samples_per_s=self.samples / max(total, 1e-9),
+            time_data=self.t_data / max(total, 1e-9),
+            time_inputs=self.t_inputs / max(total, 1e-9),
+            time_compute=self.t_compute / max(total, 1e-9),
+        )
+        self.reset()
+        return rec
+
+
+def _no_aug():
+    """Augmentation strengths that change nothing (DZI still applies on the training split)."""
+    from .augment import AugmentConfig
+
+    return AugmentConfig(p_colour=0.0, p_noise=0.0)
