@@ -38,7 +38,10 @@ def _load(name: str):
 
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="polar6d", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="polar6d",
+        description="polar6d: 6D pose of photometrically challenging objects from polarised light.",
+    )
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"polar6d {__version__}")

@@ -1,0 +1,53 @@
+"""DESIGN.md's import rules: no import runs upward (checked on the source, not at run time)."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PROJECT = {"polarimetry", "datagen", "training", "eval", "polar6d"}
+# package -> project packages it may import (module prefixes)
+ALLOWED = {
+    "polarimetry": set(),
+    "datagen": {"polarimetry", "datagen", "polar6d.cli"},
+    "eval": {"polarimetry", "datagen.layout", "datagen.reader", "eval", "polar6d.cli"},
+    "training": {"polarimetry", "datagen.layout", "datagen.reader", "eval", "training", "polar6d.cli"},
+}
+
+
+def project_imports(path: Path):
+    tree = ast.parse(path.read_text(), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module]
+        else:
+            continue
+        for name in names:
+            if name.split(".")[0] in PROJECT:
+                yield node.lineno, name
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_no_upward_imports(package):
+    bad = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for lineno, name in project_imports(path):
+            if name.split(".")[0] == package:
+                continue
+            if name == "polar6d":  # the distribution's version string
+                continue
+            if not any(name == a or name.startswith(a + ".") for a in ALLOWED[package]):
+                bad.append(f"{path.relative_to(ROOT)}:{lineno} imports {name}")
+    assert not bad, "\n".join(bad)
+
+
+def test_polarimetry_never_imports_pyplot_at_module_level():
+    for path in sorted((ROOT / "polarimetry").rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        for node in tree.body:
+            if isinstance(node, ast.Import | ast.ImportFrom):
+                mod = node.module if isinstance(node, ast.ImportFrom) else node.names[0].name
+                assert "pyplot" not in (mod or ""), f"{path} imports pyplot at import time"
