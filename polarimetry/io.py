@@ -1,0 +1,232 @@
+"""EXR (float images by named channel) and PNG (8/16-bit) reading and writing.
+
+Every writer writes a temporary file in the target's folder and renames it into place, so a reader
+never sees a half-written file. Readers raise ``ExrError`` / ``PngError`` (both ValueError) naming
+the file (and the channel) for missing, truncated or corrupt files.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import OpenEXR
+
+__all__ = [
+    "ExrError",
+    "PngError",
+    "STOKES_CHANNELS",
+    "VECTOR_CHANNELS",
+    "write_exr",
+    "read_exr",
+    "write_stokes_exr",
+    "read_stokes_exr",
+    "write_vector_exr",
+    "read_vector_exr",
+    "write_png",
+    "read_png",
+]
+
+STOKES_CHANNELS: tuple[str, ...] = tuple(f"S{k}.{c}" for k in range(4) for c in "RGB")
+VECTOR_CHANNELS: tuple[str, ...] = ("X", "Y", "Z")
+
+
+class ExrError(ValueError):
+    """An EXR file is missing, truncated, corrupt, or lacks a requested channel."""
+
+
+class PngError(ValueError):
+    """A PNG file is missing, truncated or not a decodable image."""
+
+
+def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path`` (same suffix), then rename it to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a dataset file should be readable like any other
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], half: bool = False) -> None:
+    """Write named single-channel float images to a ZIP-compressed scanline EXR.
+
+    Args:
+        channels: channel name -> 2-D array; all the same shape, finite.
+        half: store float16 instead of float32.
+
+    Shape:
+        each channel (H, W).
+    """
+    if not isinstance(channels, Mapping) or not channels:
+        raise ValueError(f"channels: need a non-empty dict of name -> (H, W) array for {path}")
+    dtype = np.float16 if half else np.float32
+    data, shape = {}, None
+    for name, a in channels.items():
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"channels: channel names must be non-empty strings, got {name!r}")
+        a = np.asarray(a)
+        if a.ndim != 2 or a.size == 0:
+            raise ValueError(f"channels[{name!r}]: expected a non-empty 2-D array, got shape {a.shape}")
+        if shape is None:
+            shape = a.shape
+        elif a.shape != shape:
+            raise ValueError(f"channels[{name!r}]: shape {a.shape} differs from the others' {shape}")
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"channels[{name!r}]: dtype {a.dtype} is not numeric")
+        if not np.isfinite(a).all():
+            raise ValueError(f"channels[{name!r}]: contains NaN or infinite values")
+        if half and np.abs(a).max() > np.finfo(np.float16).max:
+            raise ValueError(f"channels[{name!r}]: values exceed the float16 range")
+        data[name] = np.ascontiguousarray(a, dtype=dtype)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+    def write(tmp: str) -> None:
+        with OpenEXR.File(header, data) as f:
+            f.write(tmp)
+
+    _atomic(path, write)
+
+
+def read_exr(path: str | os.PathLike, channels: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """Read channels of an EXR as float32.
+
+    Args:
+        channels: names to read (all of them if None); a missing one raises ``ExrError``.
+
+    Shape:
+        each channel (H, W).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ExrError(f"{path}: no such EXR file")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            found = {name: c.pixels for name, c in f.channels().items()}
+    except (RuntimeError, ValueError, OSError, TypeError) as e:
+        raise ExrError(f"{path}: not a readable EXR (truncated or corrupt?): {e}") from e
+    if not found:
+        raise ExrError(f"{path}: EXR has no channels")
+    wanted = list(found) if channels is None else list(channels)
+    out = {}
+    for name in wanted:
+        if name not in found:
+            raise ExrError(f"{path}: missing channel {name!r} (has {sorted(found)})")
+        a = np.asarray(found[name])
+        if a.ndim != 2 or not np.issubdtype(a.dtype, np.floating):
+            raise ExrError(
+                f"{path}: channel {name!r} is not a float image (dtype {a.dtype}, shape {a.shape})"
+            )
+        out[name] = a.astype(np.float32, copy=False)
+    return out
+
+
+def write_stokes_exr(path: str | os.PathLike, S: np.ndarray, half: bool = False) -> None:
+    """Write linear RGB Stokes images with channels S0.R S0.G S0.B S1.R ... S2.B [S3.*].
+
+    Shape:
+        S (3 or 4, H, W, 3).
+    """
+    S = np.asarray(S)
+    if S.ndim != 4 or S.shape[0] not in (3, 4) or S.shape[3] != 3:
+        raise ValueError(f"S: expected shape (3 or 4, H, W, 3) for {path}, got {S.shape}")
+    if not np.isfinite(S).all():
+        raise ValueError(f"S: contains NaN or infinite values (writing {path})")
+    names = STOKES_CHANNELS[: 3 * S.shape[0]]
+    write_exr(path, {n: S[i // 3, ..., i % 3] for i, n in enumerate(names)}, half=half)
+
+
+def read_stokes_exr(path: str | os.PathLike) -> np.ndarray:
+    """Read Stokes images written by ``write_stokes_exr`` (S3 if all three S3 channels exist).
+
+    Shape:
+        (3 or 4, H, W, 3) float32.
+    """
+    ch = read_exr(path)
+    n_vec = 4 if any(n.startswith("S3.") for n in ch) else 3
+    names = STOKES_CHANNELS[: 3 * n_vec]
+    for n in names:
+        if n not in ch:
+            raise ExrError(f"{path}: missing channel {n!r} (has {sorted(ch)})")
+    return np.stack([np.stack([ch[f"S{k}.{c}"] for c in "RGB"], axis=-1) for k in range(n_vec)])
+
+
+def write_vector_exr(path: str | os.PathLike, v: np.ndarray, half: bool = False) -> None:
+    """Write a 3-vector image (normals, NOCS) with channels X Y Z.
+
+    Shape:
+        v (H, W, 3).
+    """
+    v = np.asarray(v)
+    if v.ndim != 3 or v.shape[2] != 3:
+        raise ValueError(f"v: expected shape (H, W, 3) for {path}, got {v.shape}")
+    write_exr(path, {n: v[..., i] for i, n in enumerate(VECTOR_CHANNELS)}, half=half)
+
+
+def read_vector_exr(path: str | os.PathLike) -> np.ndarray:
+    """Read a 3-vector image with channels X Y Z.
+
+    Shape:
+        (H, W, 3) float32.
+    """
+    ch = read_exr(path, VECTOR_CHANNELS)
+    return np.stack([ch[n] for n in VECTOR_CHANNELS], axis=-1)
+
+
+def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
+    """Write an 8- or 16-bit gray, RGB or RGBA PNG (RGB channel order in, as everywhere in polar6d).
+
+    Shape:
+        img (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), uint8 or uint16.
+    """
+    img = np.asarray(img)
+    if img.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"img: PNG needs uint8 or uint16, got {img.dtype} (writing {path})")
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4))) or img.size == 0:
+        raise ValueError(f"img: expected (H, W), (H, W, 1|3|4), got shape {img.shape} (writing {path})")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(buf.tobytes())
+
+    _atomic(path, write)
+
+
+def read_png(path: str | os.PathLike) -> np.ndarray:
+    """Read a PNG with its bit depth unchanged (RGB order for colour images).
+
+    Shape:
+        (H, W) gray, (H, W, 3) RGB or (H, W, 4) RGBA; uint8 or uint16.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PngError(f"{path}: no such PNG file")
+    data = np.frombuffer(path.read_bytes(), np.uint8)
+    if data.size < 8 or data[:8].tobytes() != b"\x89PNG\r\n\x1a\n":
+        raise PngError(f"{path}: not a PNG file")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise PngError(f"{path}: PNG is truncated or corrupt")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    return img
