@@ -1,0 +1,317 @@
+"""eval.evaluate / polar6d evaluate end to end on tiny BOP datasets written inside the tests."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from datagen.layout import frame_path, instance_path, model_path, read_model_points_mm, scene_dir, write_json
+from eval import metrics
+from eval.evaluate import evaluate_poses, match_greedy
+from eval.results import PoseEstimate, write_bop_results, write_roi_npz
+from polar6d.cli import main
+
+I3 = np.eye(3)
+
+
+def brute_diameter(v: np.ndarray) -> float:
+    return float(np.max(np.linalg.norm(v[:, None] - v[None], axis=-1)))
+
+
+def make_models(
+    root, meshes: dict[int, trimesh.Trimesh], extra_info: dict[int, dict] | None = None, names=None
+):
+    """PLY (mm) + models_info.json (+ objects.json); diameters from the vertices unless given."""
+    info = {}
+    for obj_id, mesh in meshes.items():
+        p = model_path(root, obj_id)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        mesh.export(p)
+        v = read_model_points_mm(root, obj_id)
+        lo, hi = v.min(0), v.max(0)
+        entry = {"diameter": brute_diameter(v)}
+        entry.update({f"min_{a}": float(lo[i]) for i, a in enumerate("xyz")})
+        entry.update({f"size_{a}": float(hi[i] - lo[i]) for i, a in enumerate("xyz")})
+        entry.update((extra_info or {}).get(obj_id, {}))
+        info[str(obj_id)] = entry
+    write_json(root / "models" / "models_info.json", info)
+    if names:
+        write_json(root / "models" / "objects.json", {str(k): {"name": n} for k, n in names.items()})
+    return info
+
+
+def write_scene_gt(root, split, scene_id, frames: dict[int, list[tuple[int, np.ndarray, np.ndarray]]]):
+    gt = {
+        str(im): [
+            {"obj_id": o, "cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": list(map(float, t))}
+            for o, R, t in insts
+        ]
+        for im, insts in frames.items()
+    }
+    write_json(scene_dir(root, split, scene_id) / "scene_gt.json", gt)
+
+
+def est(scene, im, obj, score, R, t):
+    return PoseEstimate(scene, im, obj, score, np.asarray(R, float), np.asarray(t, float))
+
+
+def z(dz, base=(0.0, 0.0, 0.0)):
+    return np.asarray(base, float) + [0.0, 0.0, dz]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Three objects, one scene, estimates with known errors (see the comments per image)."""
+    root = tmp_path_factory.mktemp("bop")
+    square = trimesh.Trimesh(
+        vertices=[[-10, -10, 0], [10, -10, 0], [10, 10, 0], [-10, 10, 0]],
+        faces=[[0, 1, 2], [0, 2, 3]],
+        process=False,
+    )
+    meshes = {
+        1: trimesh.creation.box(extents=(36.0, 48.0, 80.0)),  # diameter exactly 100, integer vertices
+        2: trimesh.creation.cylinder(radius=30.0, height=100.0, sections=32),
+        3: square,
+    }
+    sym = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    info = make_models(root, meshes, {2: sym, 3: {"diameter": 43.0}}, names={1: "box", 2: "cyl"})
+    assert info["1"]["diameter"] == 100.0
+    d2 = info["2"]["diameter"]
+    R0 = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    Rz = Rotation.from_rotvec([0, 0, 3 * 2 * math.pi / 32]).as_matrix()  # maps the 32-gon onto itself
+    t_cyl = np.array([200.0, 0.0, 800.0])
+    gt = {
+        0: [(1, I3, z(0)), (2, R0, t_cyl)],
+        1: [(1, I3, z(0)), (2, I3, z(700, (-150, 0, 0))), (2, I3, z(700, (150, 0, 0)))],
+        2: [(1, I3, z(0))],
+        3: [(1, I3, z(0))],
+        4: [(1, I3, z(0))],
+        5: [(1, I3, z(0))],
+        6: [(1, I3, z(0))],
+        7: [(2, I3, z(700)), (2, I3, z(710))],
+        8: [(2, I3, z(700)), (2, I3, z(730))],
+        9: [(3, I3, z(0))],
+        10: [(3, I3, z(0))],
+    }
+    write_scene_gt(root, "test", 0, gt)
+    ests = [
+        est(0, 0, 1, 0.9, I3, z(5)),  # obj1 5 mm = 0.05 d: hit
+        est(0, 0, 2, 0.9, R0 @ Rz, t_cyl),  # obj2 rotated by a symmetry: ADD-S ~ 0 (hit), ADD large (miss)
+        est(0, 1, 1, 0.9, I3, z(15)),  # 0.15 d: miss
+        est(0, 1, 2, 0.9, I3, z(702, (150, 0, 0))),  # near instance B: 2 mm
+        est(0, 1, 2, 0.8, I3, z(703, (-150, 0, 0))),  # near instance A: 3 mm
+        est(0, 1, 2, 0.1, I3, z(700, (-150, 0, 0))),  # perfect but third of two: ignored
+        # im 2: no estimate for obj1 -> miss
+        est(0, 3, 1, 0.9, I3, z(20)),  # highest score counts: 0.2 d miss ...
+        est(0, 3, 1, 0.5, I3, z(1)),  # ... this better, lower-scored extra estimate is ignored
+        est(0, 4, 2, 0.9, I3, z(0)),  # wrong object for im 4 (only obj1 there): ignored, obj1 missed
+        est(0, 5, 1, 0.9, I3, z(10)),  # exactly 0.1 d: not < 0.1 -> miss
+        est(0, 6, 1, 0.9, I3, z(9.999)),  # just below: hit
+        # im 7: e1 errors A 6, B 4 -> takes B (smallest); e2 errors A 7, B 17 -> takes A: both hit
+        est(0, 7, 2, 0.9, I3, z(706)),
+        est(0, 7, 2, 0.8, I3, z(693)),
+        # im 8: e1 errors A 45, B 15 (both >= 0.1 d): matches nothing (bop_toolkit), e2: B 2 -> 1 of 2
+        est(0, 8, 2, 0.9, I3, z(745)),
+        est(0, 8, 2, 0.8, I3, z(728)),
+        est(0, 9, 3, 0.9, I3, z(4.3)),  # 4.3 / 43 < 0.1 in floating point (4.3 < 0.1 * 43 is not): hit
+        est(0, 10, 3, 0.9, I3, z(4.4)),  # miss
+        est(0, 99, 1, 0.9, I3, z(0)),  # image without GT: ignored
+    ]
+    csv = root / "res.csv"
+    write_bop_results(csv, ests)
+    pts2 = read_model_points_mm(root, 2)
+    return {
+        "root": root,
+        "csv": csv,
+        "ests": ests,
+        "d2": d2,
+        "add_rot": metrics.add(R0 @ Rz, t_cyl, R0, t_cyl, pts2),
+    }
+
+
+def test_preconditions_of_the_constructed_errors(dataset):
+    # the symmetric estimate: ADD-S ~ 0 but ADD above the threshold
+    assert dataset["add_rot"] > 0.1 * dataset["d2"]
+    assert 0.1 * dataset["d2"] < 15.0  # im 8: e1's smaller error (15) is above the threshold
+
+
+def test_evaluate_expected_recall(dataset):
+    res = evaluate_poses(dataset["root"], "test", dataset["ests"], threshold=0.1, auc_max_mm=100.0)
+    s = res.summary["objects"]
+    assert s["1"]["add"] == s["1"]["adds"] == s["1"]["ad"] == pytest.approx(100 * 2 / 7, rel=1e-12)
+    assert s["2"]["add"] == pytest.approx(100 * 5 / 7, rel=1e-12)
+    assert s["2"]["adds"] == s["2"]["ad"] == pytest.approx(100 * 6 / 7, rel=1e-12)
+    assert s["3"]["add"] == s["3"]["ad"] == 50.0
+    assert (s["1"]["n_gt"], s["2"]["n_gt"], s["3"]["n_gt"]) == (7, 7, 2)
+    assert (s["1"]["n_est"], s["2"]["n_est"], s["3"]["n_est"]) == (6, 9, 2)
+    assert res.n_est_ignored == 1
+    assert (s["1"]["symmetric"], s["2"]["symmetric"], s["1"]["name"], s["3"]["name"]) == (
+        False,
+        True,
+        "box",
+        "3",
+    )
+    assert res.summary["mean"]["ad"] == pytest.approx((200 / 7 + 600 / 7 + 50) / 3, rel=1e-12)
+    # per-instance errors (threshold-free greedy matching): te over matched instances
+    assert s["1"]["te_mm_mean"] == pytest.approx((5 + 15 + 20 + 10 + 9.999) / 5, abs=1e-9)
+    assert s["1"]["re_deg_mean"] == pytest.approx(0.0, abs=1e-6)
+    assert s["1"]["n_matched"] == 5
+    # obj2: im0 0 (symmetry), im1 2, 3; im7 4, 7; im8 without threshold e1 -> B (15), e2 -> A (28)
+    assert s["2"]["te_mm_mean"] == pytest.approx((0 + 2 + 3 + 4 + 7 + 15 + 28) / 7, abs=1e-6)
+    # symmetry-aware rotation error: the estimate is within half a discretisation step of a symmetry
+    assert s["2"]["re_deg_mean"] <= 0.5 * 360 / math.ceil(math.pi / 0.01) / 7 + 1e-9
+    e1 = np.array([5, 15, np.inf, 20, np.inf, 10, 9.999])
+    assert s["1"]["auc_ad"] == pytest.approx(100 * np.mean(np.clip(1 - e1 / 100, 0, 1)), rel=1e-12)
+
+
+def test_symmetric_override(dataset):
+    res = evaluate_poses(dataset["root"], "test", dataset["ests"], symmetric_ids=set())
+    assert res.summary["objects"]["2"]["ad"] == res.summary["objects"]["2"]["add"]
+    assert res.summary["objects"]["2"]["symmetric"] is False
+
+
+def test_match_greedy_as_bop_toolkit():
+    E = np.array([[6.0, 4.0], [7.0, 17.0]])
+    assert match_greedy(E, 10.0).tolist() == [1, 0]
+    # the first estimate has nothing below the threshold and does not take a GT
+    assert match_greedy(np.array([[45.0, 15.0], [28.0, 2.0]]), 10.0).tolist() == [-1, 1]
+    assert match_greedy(np.array([[45.0, 15.0], [28.0, 2.0]]), np.inf).tolist() == [1, 0]
+    # ties go to the lower GT index; NaN never matches
+    assert match_greedy(np.array([[3.0, 3.0]]), 10.0).tolist() == [0]
+    assert match_greedy(np.array([[np.nan, np.nan]]), np.inf).tolist() == [-1]
+
+
+def test_cli_end_to_end_json_and_plots(dataset, tmp_path, capsys):
+    out_json, plots = tmp_path / "scores.json", tmp_path / "plots"
+    args = ["evaluate", "--data", str(dataset["root"]), "--split", "test", "--results", str(dataset["csv"])]
+    rc = main(args + ["--json", str(out_json), "--plots", str(plots), "--no-progress"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "box" in captured.out and "ADD(-S)" in captured.out and "mean" in captured.out
+    assert "1 of 18 estimates" in captured.err
+    doc = json.loads(out_json.read_text())
+    assert doc["objects"]["2"]["adds"] == pytest.approx(600 / 7, rel=1e-12)
+    assert doc["objects"]["1"]["add"] == pytest.approx(200 / 7, rel=1e-12)
+    assert doc["mean"]["n_gt"] == 16
+    assert sorted(p.name for p in plots.iterdir()) == sorted(
+        ["error_hist_ad.png", "error_hist_re.png", "error_hist_te.png", "recall.png"]
+    )
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in plots.iterdir())
+    # threshold option: at 0.2 d obj1 also gets the 0.15 d estimate and the 0.1 d one
+    rc = main(args + ["--threshold", "0.2", "--json", str(out_json), "--no-progress"])
+    assert rc == 0
+    assert json.loads(out_json.read_text())["objects"]["1"]["add"] == pytest.approx(100 * 4 / 7, rel=1e-12)
+
+
+def _run_err(args, capsys):
+    rc = main(["evaluate", *args, "--no-progress"])
+    return rc, capsys.readouterr().err
+
+
+def test_cli_errors(dataset, tmp_path, capsys):
+    root = dataset["root"]
+    bad = tmp_path / "bad.csv"
+    lines = dataset["csv"].read_text().splitlines()
+    lines[3] = "0,1,1,0.9,1 0 0 0 1 0 0 0 1,0 0,-1"
+    bad.write_text("\n".join(lines))
+    out_json = tmp_path / "x.json"
+    rc, err = _run_err(["--data", str(root), "--results", str(bad), "--json", str(out_json)], capsys)
+    assert rc == 2 and "bad.csv:4" in err and "t must have 3" in err
+    assert not out_json.exists()
+
+    unknown = tmp_path / "unknown.csv"
+    write_bop_results(unknown, [est(0, 0, 1, 0.9, I3, z(0)), est(0, 0, 77, 0.5, I3, z(0))])
+    rc, err = _run_err(["--data", str(root), "--results", str(unknown)], capsys)
+    assert rc == 2 and "unknown.csv:3" in err and "obj_id 77" in err and "models_info.json" in err
+
+    rc, err = _run_err(["--data", str(root), "--split", "val", "--results", str(unknown)], capsys)
+    assert rc == 2 and "split 'val' not found" in err
+
+    rc, err = _run_err(["--data", str(root), "--results", str(dataset["csv"]), "--threshold", "nan"], capsys)
+    assert rc == 2 and "--threshold" in err
+
+
+def test_cli_missing_scene_gt_and_models_info_entry(tmp_path, capsys):
+    root = tmp_path / "ds"
+    make_models(root, {1: trimesh.creation.box(extents=(10.0, 20.0, 30.0))})
+    write_scene_gt(root, "test", 0, {0: [(1, I3, z(500))]})
+    (root / "test" / "000001").mkdir()  # a scene folder without scene_gt.json
+    csv = tmp_path / "r.csv"
+    write_bop_results(csv, [est(0, 0, 1, 1.0, I3, z(500))])
+    rc, err = _run_err(["--data", str(root), "--results", str(csv)], capsys)
+    assert rc == 2 and "000001/scene_gt.json" in err
+    (root / "test" / "000001").rmdir()
+    write_scene_gt(root, "test", 1, {0: [(5, I3, z(500))]})  # obj 5 has no models_info entry
+    rc, err = _run_err(["--data", str(root), "--results", str(csv)], capsys)
+    assert rc == 2 and "models_info.json: no entry for obj_id 5" in err
+
+
+def test_cli_roi_normal_metrics(tmp_path, capsys):
+    from polarimetry.io import write_png, write_vector_exr
+
+    root = tmp_path / "ds"
+    make_models(root, {1: trimesh.creation.box(extents=(36.0, 48.0, 80.0))})
+    write_scene_gt(root, "test", 0, {0: [(1, I3, z(500))]})
+    H, W = 48, 64
+    normals = np.zeros((H, W, 3), np.float32)
+    mask = np.zeros((H, W), np.uint8)
+    normals[10:30, 20:40] = [0.0, 0.0, -1.0]  # the visible object: rows 10..29, columns 20..39
+    mask[10:30, 20:40] = 255
+    write_vector_exr(frame_path(root, "test", 0, "normal", 0), normals)
+    write_png(instance_path(root, "test", 0, "mask_visib", 0, 0), mask)
+
+    # the ROI covers pixel columns 10..41 and rows 0..31 (edges at half pixels): each source pixel is
+    # 2 x 2 ROI pixels, so the GT mask lands exactly on ROI rows / columns 20..59
+    box = [9.5, -0.5, 41.5, 31.5]
+    rot = Rotation.from_rotvec(np.radians([10.0, 0, 0])).as_matrix()
+    wrong = Rotation.from_rotvec(np.radians([90.0, 0, 0])).as_matrix()
+    n_pred = np.tile(np.array([0.0, 0.0, -1.0]) @ wrong.T, (64, 64, 1))
+    n_pred[20:60, 20:60] = np.array([0.0, 0.0, -1.0]) @ rot.T  # 10 deg off inside, 90 deg outside
+    m_pred = np.zeros((64, 64))
+    m_pred[20:60, 24:64] = 0.9  # shifted by 4 ROI columns: IoU = 36 / 44
+    csv = tmp_path / "pred.csv"
+    ests = [est(0, 0, 1, 0.9, I3, z(501)), est(0, 0, 1, 0.1, I3, z(900))]  # the second one is extra
+    write_bop_results(csv, ests)
+    write_roi_npz(
+        tmp_path / "pred_roi.npz",
+        scene_id=[0, 0],
+        im_id=[0, 0],
+        obj_id=[1, 1],
+        roi_xyxy=[box, [0, 0, 10, 10]],
+        normals=np.stack([n_pred, np.tile([1.0, 0, 0], (64, 64, 1))]),
+        mask=np.stack([m_pred, np.zeros((64, 64))]),
+    )
+    out_json = tmp_path / "s.json"
+    rc = main(
+        [
+            "evaluate",
+            "--data",
+            str(root),
+            "--results",
+            str(csv),
+            "--roi",
+            "--json",
+            str(out_json),
+            "--no-progress",
+        ]
+    )
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    n = json.loads(out_json.read_text())["objects"]["1"]["normals"]
+    assert n["n_px"] == 40 * 40 and n["n_roi"] == 1
+    assert n["mean"] == pytest.approx(10.0, abs=0.1) and n["median"] == pytest.approx(
+        10.0, abs=0.1
+    )  # float16
+    assert (n["pct_11_25"], n["pct_22_5"], n["pct_30"]) == (100.0, 100.0, 100.0)
+    assert n["mask_iou_mean"] == pytest.approx(36 / 44, rel=1e-12)
+    assert "normal angles" in captured.out
+
+    # a ROI file that is not row-aligned with the CSV is refused
+    write_bop_results(csv, ests[:1])
+    rc, err = _run_err(["--data", str(root), "--results", str(csv), "--roi"], capsys)
+    assert rc == 2 and "pred_roi.npz: 2 rows" in err
