@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from polarimetry.io import atomic_write
 
 MANIFEST = "dataset.json"
 CAMERA = "camera.json"
@@ -44,10 +44,8 @@ INSTANCE_FILES = {
 }
 SCENE_JSONS = ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
 
-# pol/*.exr channel names: S0.R S0.G S0.B S1.R ... (S3.* optional)
-STOKES_CHANNELS = [f"S{i}.{c}" for i in range(3) for c in "RGB"]
-STOKES3_CHANNELS = [f"S3.{c}" for c in "RGB"]
-VECTOR_CHANNELS = ["X", "Y", "Z"]  # normal/ and nocs/
+# pol/*.exr channels S0.R S0.G S0.B S1.R ... S2.B (S3.* optional) and normal/, nocs/ channels X Y Z
+# are defined by polarimetry.io (STOKES_CHANNELS, VECTOR_CHANNELS), which reads and writes them.
 DEFAULT_DEPTH_SCALE = 0.1  # uint16 * depth_scale = mm
 
 
@@ -80,17 +78,7 @@ def atomic_write_with(path: str | Path, writer: Callable[[str], Any], suffix: st
 
     ``suffix`` keeps the file ending for writers that pick a format from it (OpenCV, OpenEXR).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        writer(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, writer, suffix=suffix)
 
 
 def to_json_bytes(obj: Any) -> bytes:

@@ -13,8 +13,43 @@ from .fresnel import (
     zenith_diffuse,
     zenith_specular,
 )
+from .io import (
+    STOKES_CHANNELS,
+    VECTOR_CHANNELS,
+    ExrError,
+    PngError,
+    read_exr,
+    read_png,
+    read_stokes_exr,
+    read_vector_exr,
+    write_exr,
+    write_png,
+    write_stokes_exr,
+    write_vector_exr,
+)
 from .priors import InverseModel, inverse_model, normal_priors
+from .sensor import (
+    CAMERA_PRESETS,
+    MONO_RGB_WEIGHTS,
+    NOMINAL_ANGLES_DEG,
+    PATTERNS,
+    CameraModel,
+    MosaicPattern,
+    demosaic,
+    mosaic,
+    simulate_sensor,
+    stokes_from_raw,
+)
 from .stokes import aolp, dolp, intensities_from_stokes, stokes_from_intensities
+from .vis import (
+    aolp_to_rgb,
+    contact_sheet,
+    dolp_to_rgb,
+    mask_to_rgb,
+    normals_to_rgb,
+    signed_to_rgb,
+    tonemap_srgb8,
+)
 
 __all__ = [
     "stokes_from_intensities",
@@ -32,4 +67,36 @@ __all__ = [
     "normal_priors",
     "inverse_model",
     "InverseModel",
+    # sensor
+    "NOMINAL_ANGLES_DEG",
+    "MONO_RGB_WEIGHTS",
+    "MosaicPattern",
+    "PATTERNS",
+    "mosaic",
+    "demosaic",
+    "CameraModel",
+    "CAMERA_PRESETS",
+    "simulate_sensor",
+    "stokes_from_raw",
+    # io
+    "ExrError",
+    "PngError",
+    "STOKES_CHANNELS",
+    "VECTOR_CHANNELS",
+    "write_exr",
+    "read_exr",
+    "write_stokes_exr",
+    "read_stokes_exr",
+    "write_vector_exr",
+    "read_vector_exr",
+    "write_png",
+    "read_png",
+    # vis
+    "aolp_to_rgb",
+    "dolp_to_rgb",
+    "signed_to_rgb",
+    "normals_to_rgb",
+    "mask_to_rgb",
+    "tonemap_srgb8",
+    "contact_sheet",
 ]

@@ -43,11 +43,17 @@ class PngError(ValueError):
     """A PNG file is missing, truncated or not a decodable image."""
 
 
-def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path`` (same suffix), then rename it to ``path``."""
+def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: str | None = None) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it to ``path`` (atomic).
+
+    The temporary keeps ``suffix`` (default: the path's) because OpenCV and OpenEXR pick the format
+    from the file name. On any failure the temporary is removed and ``path`` is left untouched.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix, dir=path.parent
+    )
     os.close(fd)
     try:
         write(tmp)
@@ -96,7 +102,7 @@ def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], half:
         with OpenEXR.File(header, data) as f:
             f.write(tmp)
 
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def read_exr(path: str | os.PathLike, channels: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -207,7 +213,7 @@ def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
         with open(tmp, "wb") as f:
             f.write(buf.tobytes())
 
-    _atomic(path, write)
+    atomic_write(path, write)
 
 
 def read_png(path: str | os.PathLike) -> np.ndarray:
