@@ -1,0 +1,441 @@
+"""Pose training / inference samples: one square ROI per object instance (or detection), the Batch dict.
+
+``PoseDataset`` reads a dataset through ``datagen.reader.DatasetReader`` and returns, per sample,
+the cropped **linear Stokes** image (inputs are derived later, per batch and on the device, by
+``training.modalities.assemble_inputs``), the targets at output resolution and the crop / object
+information of TEAM.md's Batch dict. ``collate`` stacks samples into tensors; ``build_loader``
+gives a DataLoader whose order is a pure function of (seed, epoch) -- also under DDP -- so training
+resumes exactly.
+
+Per sample (R = input_res, O = output_res), numpy:
+    stokes (3, C, R, R) float32 linear Stokes (C = 3, or 1 for a mono raw camera), prior_eta (),
+    K, K_crop (3, 3) (K_crop at input res), roi_center_px (2,), roi_size_px (),
+    coords2d (2, O, O), mask_visib (1, O, O), nocs (3, O, O), normals (3, O, O) (both 0 outside
+    this instance's visible mask), R_cam_obj (3, 3), t_cam_obj_m (3,), rot6d_allo (6,),
+    site (3,) (at output res O), model_points_m (P, 3), extent_m (3,), sym_R (S_max, 3, 3)
+    (identity first, padded with identities), sym_count (), obj_id, obj_index, scene_id, im_id,
+    gt_id (-1 without a matched GT), has_gt (bool), score () (detector score, 1 for GT boxes).
+Targets are resampled nearest (never blended); AoLP / DoLP are never resampled.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from datagen.reader import DatasetReader
+from eval.symmetry import symmetry_transforms
+
+from .augment import AugmentConfig, augment_stokes
+from .crops import crop_coords2d, crop_intrinsics, roi_dzi, roi_fixed, warp_linear, warp_nearest
+from .pose import ego_to_allo, matrix_to_rot6d, site_encode
+
+__all__ = ["PoseDataset", "SampleRef", "collate", "build_loader", "DeterministicSampler"]
+__all__ += ["model_points_subset", "symmetry_rotations", "read_detections"]
+
+SOURCES = ("pol", "raw")
+
+
+@dataclass(frozen=True)
+class SampleRef:
+    """One sample: an instance (or detection) of a frame and its box (BOP x, y, w, h)."""
+
+    scene_id: int
+    im_id: int
+    gt_id: int  # -1: a detection without a matching GT instance
+    obj_id: int
+    bbox: tuple[float, float, float, float]
+    score: float = 1.0
+
+
+def model_points_subset(points_mm: np.ndarray, n: int, obj_id: int) -> np.ndarray:
+    """``n`` model vertices (metres), drawn deterministically per object (with replacement if fewer).
+
+    Shape: (V, 3) mm -> (n, 3) float32 metres.
+    """
+    rng = np.random.default_rng([0x9E37, int(obj_id)])
+    idx = rng.choice(len(points_mm), size=n, replace=len(points_mm) < n)
+    return (np.asarray(points_mm, np.float64)[np.sort(idx)] * 1e-3).astype(np.float32)
+
+
+def symmetry_rotations(model_info: dict, n_continuous: int = 36) -> np.ndarray:
+    """Symmetry rotations of a model, identity first; continuous axes in ``n_continuous`` steps.
+
+    Uses ``eval.symmetry.symmetry_transforms`` (bop_toolkit's expansion); translations are dropped
+    (the point-matching loss compares rotations only). Shape: -> (S, 3, 3) float32.
+    """
+    step = math.pi / (n_continuous - 0.5)  # ceil(pi / step) == n_continuous steps over 360 degrees
+    R, _ = symmetry_transforms(model_info, max_sym_disc_step=step)
+    return R.astype(np.float32)
+
+
+def read_detections(path: str | Path, score_min: float = 0.0) -> dict[tuple[int, int], list[dict]]:
+    """BOP detections JSON (list of {scene_id, image_id, category_id, bbox [x, y, w, h], score}).
+
+    Returns: {(scene_id, im_id): [dict(obj_id, bbox, score)]} with score >= score_min.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: detections file not found")
+    try:
+        dets = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    if not isinstance(dets, list):
+        raise ValueError(f"{p}: expected a list of BOP detections")
+    out: dict[tuple[int, int], list[dict]] = {}
+    for k, d in enumerate(dets):
+        try:
+            key = (int(d["scene_id"]), int(d["image_id"]))
+            bbox = tuple(float(x) for x in d["bbox"])
+            score = float(d.get("score", 1.0))
+            obj_id = int(d["category_id"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{p}: detection [{k}] needs scene_id, image_id, category_id, bbox") from e
+        if len(bbox) != 4 or not all(map(math.isfinite, bbox)) or bbox[2] <= 0 or bbox[3] <= 0:
+            raise ValueError(f"{p}: detection [{k}].bbox must be 4 finite values with w, h > 0")
+        if score >= score_min:
+            out.setdefault(key, []).append({"obj_id": obj_id, "bbox": bbox, "score": score})
+    return out
+
+
+def _iou_xywh(a, b) -> float:
+    ax1, ay1, bx1, by1 = a[0] + a[2], a[1] + a[3], b[0] + b[2], b[1] + b[3]
+    iw = max(0.0, min(ax1, bx1) - max(a[0], b[0]))
+    ih = max(0.0, min(ay1, by1) - max(a[1], b[1]))
+    inter = iw * ih
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return inter / union if union > 0 else 0.0
+
+
+class PoseDataset(Dataset):
+    """Samples of the Batch dict (module docstring), one per visible instance or per detection.
+
+    Args:
+        root: dataset folder (read through ``DatasetReader``).
+        split: split name.
+        modality: a key of ``training.modalities.MODALITIES`` (kept for the consumer; the sample
+            always carries the Stokes crop, inputs are made per batch).
+        input_res, output_res: R and O.
+        train: DZI + augmentation (else a fixed pad-1.5 ROI, no augmentation).
+        min_visib_fract: instances below this visible fraction (or with no visible pixel) are skipped.
+        source: "pol" (clean Stokes) or "raw" (the sensor mosaic through ``stokes_from_raw`` with the
+            dataset's sensor camera).
+        boxes: "gt" (the visible GT box) or the path of a BOP detections JSON (one sample per
+            detection; GT matched by obj_id and IoU >= ``match_iou`` when the split has GT).
+        seed: the base of every random draw (DZI, augmentation): sample i of epoch e draws from
+            ``np.random.default_rng([seed, e, i])``, independent of workers.
+        augment: augmentation strengths; None / True: ``AugmentConfig()`` when training (none at
+            test), False: none.
+        n_model_points, n_sym_steps: model point count and continuous-symmetry discretisation.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        modality: str = "polrgb+phyn",
+        input_res: int = 256,
+        output_res: int = 64,
+        train: bool = True,
+        min_visib_fract: float = 0.1,
+        source: str = "pol",
+        boxes: str | Path = "gt",
+        seed: int = 0,
+        augment: AugmentConfig | bool | None = None,
+        n_model_points: int = 3000,
+        n_sym_steps: int = 36,
+        dzi: dict | None = None,
+        pad: float = 1.5,
+        match_iou: float = 0.5,
+        reader: DatasetReader | None = None,
+    ):
+        from .modalities import MODALITIES
+
+        if modality not in MODALITIES:
+            raise ValueError(f"modality: '{modality}' unknown, expected one of {sorted(MODALITIES)}")
+        if source not in SOURCES:
+            raise ValueError(f"source: '{source}' unknown, expected one of {SOURCES}")
+        if input_res <= 0 or output_res <= 0:
+            raise ValueError(f"input_res / output_res must be > 0, got {input_res} / {output_res}")
+        self.reader = reader if reader is not None else DatasetReader(root)
+        self.split, self.modality, self.train = split, modality, bool(train)
+        self.input_res, self.output_res = int(input_res), int(output_res)
+        self.source, self.seed, self.epoch = source, int(seed), 0
+        if augment is None or augment is True:
+            augment = AugmentConfig() if train else None
+        self.augment = augment or None  # False: no augmentation
+        self.dzi = {"scale_range": 0.25, "shift_range": 0.25, "pad": pad, **(dzi or {})}
+        self.pad = float(pad)
+        self.camera_model = None
+        if source == "raw":
+            self.camera_model = self.reader.sensor_camera()
+            if self.camera_model is None:
+                raise ValueError(f"{self.reader.root}: source='raw' needs a sensor camera in dataset.json")
+
+        objects, infos = self.reader.objects(), self.reader.models_info()
+        self.obj_ids = sorted(infos)
+        self.obj_index = {oid: k for k, oid in enumerate(self.obj_ids)}
+        self.prior_eta = {oid: float(objects[oid]["prior_eta"]) for oid in self.obj_ids}
+        self.model_points = {
+            oid: model_points_subset(self.reader.model_points_mm(oid), n_model_points, oid)
+            for oid in self.obj_ids
+        }
+        self.extent_m = {
+            oid: np.array([infos[oid][f"size_{a}"] for a in "xyz"], np.float32) * 1e-3 for oid in self.obj_ids
+        }
+        syms = {oid: symmetry_rotations(infos[oid], n_sym_steps) for oid in self.obj_ids}
+        self.sym_max = max(len(s) for s in syms.values())
+        self.sym_R, self.sym_count = {}, {}
+        for oid, s in syms.items():
+            pad_R = np.broadcast_to(np.eye(3, dtype=np.float32), (self.sym_max - len(s), 3, 3))
+            self.sym_R[oid] = np.concatenate([s, pad_R])
+            self.sym_count[oid] = len(s)
+
+        self.samples = self._index(boxes, float(min_visib_fract), float(match_iou))
+
+    # -------------------------------------------------------------------------------- index
+    def _gt(self, scene_id: int, im_id: int) -> list[dict]:
+        try:
+            return self.reader.gt(self.split, scene_id, im_id)
+        except FileNotFoundError:  # real captures without annotations
+            return []
+
+    def _index(self, boxes, min_visib_fract: float, match_iou: float) -> list[SampleRef]:
+        frames = self.reader.frames(self.split)
+        refs: list[SampleRef] = []
+        if isinstance(boxes, str) and boxes == "gt":
+            for sid, iid in frames:
+                for g in self._gt(sid, iid):
+                    if g["px_count_visib"] > 0 and g["visib_fract"] >= min_visib_fract:
+                        refs.append(
+                            SampleRef(sid, iid, g["gt_id"], g["obj_id"], tuple(map(float, g["bbox_visib"])))
+                        )
+            return refs
+        dets = read_detections(boxes)
+        for sid, iid in frames:
+            gts = self._gt(sid, iid)
+            for d in dets.get((sid, iid), []):
+                if d["obj_id"] not in self.obj_index:
+                    raise ValueError(
+                        f"{boxes}: detection of obj_id {d['obj_id']} not in the dataset's models"
+                    )
+                best, best_iou = -1, match_iou
+                for g in gts:
+                    if g["obj_id"] == d["obj_id"] and g["px_count_visib"] > 0:
+                        iou = _iou_xywh(d["bbox"], g["bbox_visib"])
+                        if iou >= best_iou:
+                            best, best_iou = g["gt_id"], iou
+                refs.append(SampleRef(sid, iid, best, d["obj_id"], d["bbox"], d["score"]))
+        return refs
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the random draws of an epoch (called by ``build_loader``)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    # -------------------------------------------------------------------------------- sample
+    def full_stokes(self, scene_id: int, im_id: int) -> np.ndarray:
+        """Linear Stokes of the whole frame from the selected source. Shape: (3, H, W, C) float32."""
+        if self.source == "raw":
+            from polarimetry.sensor import stokes_from_raw
+
+            raw = self.reader.raw(self.split, scene_id, im_id)
+            if raw is None:
+                raise FileNotFoundError(f"{self.reader.root}: frame {scene_id}/{im_id} has no raw/ mosaic")
+            return stokes_from_raw(raw, self.camera_model)
+        return self.reader.stokes(self.split, scene_id, im_id)[:3]
+
+    def __getitem__(self, i: int) -> dict:
+        ref = self.samples[i]
+        R_in, O = self.input_res, self.output_res
+        cam = self.reader.camera(self.split, ref.scene_id, ref.im_id)
+        K, H, W = cam["K"], cam["height"], cam["width"]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        if self.train:
+            center, size = roi_dzi(ref.bbox, rng, (H, W), **self.dzi)
+        else:
+            center, size = roi_fixed(ref.bbox, self.pad, (H, W))
+
+        S = self.full_stokes(ref.scene_id, ref.im_id)  # (3, H, W, C)
+        C = S.shape[-1]
+        crop = warp_linear(np.moveaxis(S, 0, 2).reshape(H, W, 3 * C), center, size, R_in)
+        S_crop = np.moveaxis(crop.reshape(R_in, R_in, 3, C), 2, 0)  # (3, R, R, C)
+        if self.augment is not None:
+            S_crop = augment_stokes(S_crop, rng, self.augment)
+        stokes = np.ascontiguousarray(np.moveaxis(S_crop, 3, 1), dtype=np.float32)  # (3, C, R, R)
+
+        oid = ref.obj_id
+        sample = {
+            "stokes": stokes,
+            "prior_eta": np.float32(self.prior_eta[oid]),
+            "K": K.astype(np.float32),
+            "K_crop": crop_intrinsics(K, center, size, R_in).astype(np.float32),
+            "roi_center_px": np.asarray(center, np.float32),
+            "roi_size_px": np.float32(size),
+            "coords2d": crop_coords2d(center, size, O, W, H),
+            "obj_id": np.int64(oid),
+            "obj_index": np.int64(self.obj_index[oid]),
+            "scene_id": np.int64(ref.scene_id),
+            "im_id": np.int64(ref.im_id),
+            "gt_id": np.int64(ref.gt_id),
+            "score": np.float32(ref.score),
+            "model_points_m": self.model_points[oid],
+            "extent_m": self.extent_m[oid],
+            "sym_R": self.sym_R[oid],
+            "sym_count": np.int64(self.sym_count[oid]),
+        }
+        sample.update(self._targets(ref, K, H, W, center, size))
+        return sample
+
+    def _targets(self, ref: SampleRef, K, H: int, W: int, center, size: float) -> dict:
+        O = self.output_res
+        if ref.gt_id < 0:
+            z = np.zeros
+            return {
+                "has_gt": np.bool_(False),
+                "mask_visib": z((1, O, O), np.float32),
+                "nocs": z((3, O, O), np.float32),
+                "normals": z((3, O, O), np.float32),
+                "R_cam_obj": np.eye(3, dtype=np.float32),
+                "t_cam_obj_m": z(3, np.float32),
+                "rot6d_allo": matrix_to_rot6d(torch.eye(3)).numpy(),
+                "site": z(3, np.float32),
+            }
+        sp, sid, iid = self.split, ref.scene_id, ref.im_id
+        g = self._gt(sid, iid)[ref.gt_id]
+        m = warp_nearest(self.reader.mask_visib(sp, sid, iid, ref.gt_id), center, size, O)
+        nocs = warp_nearest(self.reader.nocs(sp, sid, iid), center, size, O) * m[..., None]
+        normals = warp_nearest(self.reader.normals(sp, sid, iid), center, size, O) * m[..., None]
+        T = g["T_cam_obj_mm"]
+        R = torch.as_tensor(T[:3, :3], dtype=torch.float64)
+        t_m = torch.as_tensor(T[:3, 3] * 1e-3, dtype=torch.float64)
+        site = site_encode(
+            t_m,
+            torch.as_tensor(K),
+            torch.as_tensor(np.asarray(center, np.float64)),
+            torch.tensor(float(size)),
+            O,
+        )
+        return {
+            "has_gt": np.bool_(True),
+            "mask_visib": m[None].astype(np.float32),
+            "nocs": np.ascontiguousarray(np.moveaxis(nocs, 2, 0), np.float32),
+            "normals": np.ascontiguousarray(np.moveaxis(normals, 2, 0), np.float32),
+            "R_cam_obj": R.numpy().astype(np.float32),
+            "t_cam_obj_m": t_m.numpy().astype(np.float32),
+            "rot6d_allo": matrix_to_rot6d(ego_to_allo(R, t_m)).numpy().astype(np.float32),
+            "site": site.numpy().astype(np.float32),
+        }
+
+
+# ---------------------------------------------------------------------------------------- loading
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack per-sample dicts into the Batch dict of tensors (numbers -> (B,) tensors)."""
+    if not samples:
+        raise ValueError("collate: empty batch")
+    out = {}
+    for k in samples[0]:
+        vals = [s[k] for s in samples]
+        out[k] = torch.from_numpy(np.stack([np.asarray(v) for v in vals]))
+    return out
+
+
+class DeterministicSampler(Sampler[int]):
+    """Sample order as a pure function of (seed, epoch), split over ranks like ``DistributedSampler``.
+
+    Shuffled: ``np.random.default_rng([seed, epoch]).permutation(n)``; the list is padded by
+    wrapping (or truncated with ``drop_last``) to a multiple of ``num_replicas`` and rank r takes
+    every num_replicas-th index from r. ``start`` skips this rank's first indices (exact resume).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        shuffle: bool,
+        seed: int,
+        epoch: int,
+        num_replicas: int = 1,
+        rank: int = 0,
+        drop_last: bool = False,
+        start: int = 0,
+    ):
+        if not 0 <= rank < num_replicas:
+            raise ValueError(f"rank {rank} not in [0, {num_replicas})")
+        order = np.random.default_rng([int(seed), int(epoch)]).permutation(n) if shuffle else np.arange(n)
+        if drop_last:
+            order = order[: (n // num_replicas) * num_replicas]
+        elif n % num_replicas and n > 0:
+            extra = num_replicas - n % num_replicas
+            order = np.concatenate([order, np.resize(order, extra)])
+        self.indices = [int(i) for i in order[rank::num_replicas][int(start) :]]
+
+    def __iter__(self):
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def _worker_init(_: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def build_loader(
+    dataset: Dataset,
+    batch_size: int,
+    shuffle: bool,
+    seed: int,
+    epoch: int,
+    distributed: bool = False,
+    *,
+    num_workers: int = 0,
+    drop_last: bool | None = None,
+    start_batch: int = 0,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """A DataLoader with a (seed, epoch)-deterministic order (``DeterministicSampler``).
+
+    Args:
+        distributed: split over the ranks of the initialised ``torch.distributed`` process group.
+        drop_last: drop the last incomplete batch (default: ``shuffle``, i.e. when training).
+        start_batch: skip this many batches of this rank (resume mid-epoch).
+    """
+    if batch_size <= 0:
+        raise ValueError(f"batch_size must be > 0, got {batch_size}")
+    drop_last = shuffle if drop_last is None else drop_last
+    world, rank = 1, 0
+    if distributed:
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            raise RuntimeError("build_loader(distributed=True) needs an initialised torch.distributed group")
+        world, rank = dist.get_world_size(), dist.get_rank()
+    if hasattr(dataset, "set_epoch"):
+        dataset.set_epoch(epoch)
+    sampler = DeterministicSampler(
+        len(dataset), shuffle, seed, epoch, world, rank, drop_last=drop_last, start=start_batch * batch_size
+    )
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        collate_fn=collate,
+        num_workers=num_workers,
+        drop_last=drop_last,
+        pin_memory=pin_memory,
+        worker_init_fn=_worker_init if num_workers > 0 else None,
+    )
