@@ -81,10 +81,11 @@ def intensity_noise(
     Shape:
         S (3, ..., C) -> (3, ..., C), same dtype.
     """
-    I = intensities_from_stokes(S[:3].astype(np.float64), ANGLES_DEG, axis=0)
+    dt = np.float64 if S.dtype == np.float64 else np.float32
+    I = intensities_from_stokes(S[:3].astype(dt), ANGLES_DEG, axis=0)
     m = max(float(I.mean()), 1e-12)
-    std = np.sqrt((read_sigma * m) ** 2 + shot_scale * m * np.maximum(I, 0.0))
-    I = np.maximum(I + std * rng.standard_normal(I.shape), 0.0)
+    std = np.sqrt(dt((read_sigma * m) ** 2) + dt(shot_scale * m) * np.maximum(I, 0.0))
+    I = np.maximum(I + std * rng.standard_normal(I.shape, dtype=dt), 0.0)
     return project_physical(stokes_from_intensities(I, ANGLES_DEG, axis=0)).astype(S.dtype)
 
 

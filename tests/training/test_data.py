@@ -109,6 +109,9 @@ def test_loader_order_is_deterministic_per_seed_and_epoch(tiny):
     assert len(orders) > 1  # epochs reshuffle
     # resume: skipping one batch gives the tail of the same order
     assert run(0, 0, start_batch=1)[0] == order[2:]
+    # worker processes draw exactly what the main process draws
+    order_w, bw = run(0, 0, num_workers=2)
+    assert order_w == order and all(torch.equal(x["stokes"], y["stokes"]) for x, y in zip(b1, bw))
     # DDP-compatible: two ranks partition the (wrapped) order
     r0 = DeterministicSampler(5, True, 0, 2, num_replicas=2, rank=0).indices
     r1 = DeterministicSampler(5, True, 0, 2, num_replicas=2, rank=1).indices
