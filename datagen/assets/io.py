@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from datagen import layout
 from datagen.assets.model import ObjectModel, models_info_entry
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -81,6 +80,8 @@ def write_models(root: str | Path, models: dict[int, ObjectModel], materials: di
     is written atomically and byte-deterministically; the JSONs go last, so a reader never sees an
     index naming a model that is not there.
     """
+    from datagen import layout  # imported here: layout pulls in polarimetry (torch), meshes alone need not
+
     missing = sorted(set(models) - set(materials))
     if missing:
         raise ValueError(f"write_models: no material given for obj_id(s) {missing}")

@@ -20,6 +20,7 @@ from datagen.assets import (
     load_mesh_file,
     model_from_mesh,
     models_info_entry,
+    ply_bytes,
     sample_surface_points,
     stable_poses,
     symmetry_transforms,
@@ -435,3 +436,22 @@ def test_model_from_loaded_mesh_is_centred_oriented_and_creased(tmp_path):
     np.testing.assert_allclose(
         n[side, :2], mesh.vertices[side, :2] / 10.0, atol=1e-5
     )  # radial outward (float32 vertices)
+
+
+def test_builtin_ply_bytes_identical_across_processes(models):
+    """Fresh interpreters (other hash seeds, no cache) build byte-identical PLYs."""
+    import hashlib
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, sys; from datagen.assets import build_builtin as b, ply_bytes; "
+        "print(' '.join(hashlib.sha256(ply_bytes(b(n).mesh_mm)).hexdigest() for n in sys.argv[1:]))"
+    )
+    env = dict(os.environ, PYTHONHASHSEED="12345")
+    out = subprocess.run(
+        [sys.executable, "-c", code, *NAMES], capture_output=True, text=True, env=env, check=True
+    )
+    here = [hashlib.sha256(ply_bytes(models[n].mesh_mm)).hexdigest() for n in NAMES]
+    assert out.stdout.split() == here
