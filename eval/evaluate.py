@@ -34,6 +34,7 @@ from datagen.layout import (
     frame_path,
     instance_path,
     list_scenes,
+    model_path,
     read_json,
     read_model_points_mm,
     read_models_info,
@@ -132,8 +133,11 @@ def load_objects(
     except (FileNotFoundError, ValueError) as e:
         raise EvalError(str(e)) from None
     names = {}
-    if (Path(root) / OBJECTS).is_file():
-        names = {int(k): str(v.get("name", k)) for k, v in read_json(Path(root) / OBJECTS).items()}
+    if (Path(root) / OBJECTS).is_file():  # optional: names for the tables
+        try:
+            names = {int(k): str(v.get("name", k)) for k, v in read_json(Path(root) / OBJECTS).items()}
+        except (ValueError, AttributeError, TypeError) as e:
+            raise EvalError(f"{Path(root) / OBJECTS}: expected {{obj_id: {{'name': ...}}}} ({e})") from None
     out = {}
     for obj_id in sorted(set(obj_ids)):
         if obj_id not in info:
@@ -143,11 +147,17 @@ def load_objects(
         if not isinstance(d, (int, float)) or not np.isfinite(d) or d <= 0:
             raise EvalError(f"{info_path}: obj_id {obj_id}: 'diameter' must be a positive number, got {d!r}")
         try:
-            pts = read_model_points_mm(root, obj_id)
             sym_R, sym_t = symmetry_transforms(entry, max_sym_disc_step)
+        except ValueError as e:
+            raise EvalError(f"{info_path}: obj_id {obj_id}: {e}") from None
+        try:
+            pts = read_model_points_mm(root, obj_id)
         except (FileNotFoundError, ValueError) as e:
-            where = "" if str(root) in str(e) else f"{info_path}: obj_id {obj_id}: "
-            raise EvalError(f"{where}{e}") from None
+            raise EvalError(str(e)) from None
+        except Exception as e:  # trimesh raises many types for a corrupt file
+            raise EvalError(
+                f"{model_path(root, obj_id)}: unreadable model ({type(e).__name__}: {e})"
+            ) from None
         symmetric = is_symmetric(entry) if symmetric_ids is None else obj_id in symmetric_ids
         out[obj_id] = ObjectModel(
             obj_id, pts, float(d), symmetric, sym_R, sym_t, names.get(obj_id, str(obj_id))

@@ -52,7 +52,7 @@ def plot_error_histograms(
         if threshold_by_object and label in threshold_by_object:
             ax.axvline(threshold_by_object[label], color="k", linestyle="--", linewidth=1, label="threshold")
         ax.set_title(str(label))
-        ax.set_xlabel("error")
+        ax.set_xlabel(" / ".join(errors_by_object[label]) or "error")
         ax.set_ylabel("instances")
         ax.legend(fontsize=7)
     return _save(fig, out_png)

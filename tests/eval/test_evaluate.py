@@ -249,6 +249,10 @@ def test_cli_missing_scene_gt_and_models_info_entry(tmp_path, capsys):
     write_scene_gt(root, "test", 1, {0: [(5, I3, z(500))]})  # obj 5 has no models_info entry
     rc, err = _run_err(["--data", str(root), "--results", str(csv)], capsys)
     assert rc == 2 and "models_info.json: no entry for obj_id 5" in err
+    write_scene_gt(root, "test", 1, {0: [(1, I3, z(500))]})
+    model_path(root, 1).write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")  # truncated
+    rc, err = _run_err(["--data", str(root), "--results", str(csv)], capsys)
+    assert rc == 2 and "obj_000001.ply" in err
 
 
 def test_cli_roi_normal_metrics(tmp_path, capsys):
@@ -311,7 +315,33 @@ def test_cli_roi_normal_metrics(tmp_path, capsys):
     assert n["mask_iou_mean"] == pytest.approx(36 / 44, rel=1e-12)
     assert "normal angles" in captured.out
 
+    # a missing GT normal map is named
+    frame_path(root, "test", 0, "normal", 0).unlink()
+    rc, err = _run_err(["--data", str(root), "--results", str(csv), "--roi", "--json", str(out_json)], capsys)
+    assert rc == 2 and "normal/000000.exr: not found" in err
+
     # a ROI file that is not row-aligned with the CSV is refused
     write_bop_results(csv, ests[:1])
     rc, err = _run_err(["--data", str(root), "--results", str(csv), "--roi"], capsys)
     assert rc == 2 and "pred_roi.npz: 2 rows" in err
+
+
+def test_training_curves_and_no_pyplot(tmp_path):
+    import sys
+
+    from eval.plots import plot_training_curves
+
+    log = tmp_path / "metrics.jsonl"
+    lines = [json.dumps({"step": k, "epoch": k / 10, "loss": 1.0 / (k + 1), "lr": 1e-3}) for k in range(20)]
+    lines.insert(10, json.dumps({"step": 10, "epoch": 1.0, "val/ad": 42.0}))
+    log.write_text("\n".join(lines) + "\n\n")
+    out = plot_training_curves(log, tmp_path / "curves.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "matplotlib.pyplot" not in sys.modules
+    log.write_text(lines[0] + "\n{not json\n")
+    with pytest.raises(ValueError, match=r"metrics\.jsonl:2: not valid JSON"):
+        plot_training_curves(log, tmp_path / "bad.png")
+    log.write_text(json.dumps({"step": 1, "note": "text"}) + "\n")
+    with pytest.raises(ValueError, match="no numeric metrics"):
+        plot_training_curves(log, tmp_path / "bad.png")
+    assert not (tmp_path / "bad.png").exists()

@@ -192,6 +192,12 @@ def test_normal_angle_metrics_constructed():
     assert empty["n_px"] == 0 and math.isnan(empty["mean"])
 
 
+def test_normal_thresholds_are_strict():
+    m = metrics.summarise_angles([11.25, 22.5, 30.0, 0.0])
+    assert (m["pct_11_25"], m["pct_22_5"], m["pct_30"]) == (25.0, 50.0, 75.0)
+    assert m["mean"] == pytest.approx(63.75 / 4) and m["median"] == pytest.approx(16.875)
+
+
 def test_normal_angles_accurate_near_zero():
     a = np.array([[0.0, 0.0, 1.0]])
     b = np.array([[math.sin(1e-7), 0.0, math.cos(1e-7)]])
