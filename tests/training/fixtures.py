@@ -2,10 +2,13 @@
 
 Two procedural objects (obj 1: a 60x40x30 mm box, discrete symmetries; obj 2: a cylinder r 20 mm,
 h 50 mm, continuous symmetry about z + a flip), ray-cast exactly at pixel centres with trimesh
-(masks, depth, normals, NOCS), and linear Stokes synthesised from the true normals with the
-physical model: a diffuse surface with Lambert shading S0 = albedo (0.3 + 0.7 cos theta), DoLP and
-AoLP from ``polarimetry.inverse_model`` (rho_d, aolp_d, eta = the object's prior_eta); unpolarised
-grey background. Files go through the real writer (``datagen.writer.write_frame``) and layout.
+(masks, depth, shading normals = the PLY's vertex normals interpolated at the hit, NOCS), and
+linear Stokes synthesised from those normals with the physical model: a diffuse surface with
+Lambert shading S0 = albedo (0.3 + 0.7 cos theta), DoLP and AoLP from
+``polarimetry.inverse_model`` (rho_d, aolp_d, eta = the object's prior_eta); unpolarised grey
+background. Files go through the real writers (``datagen.assets.write_models``,
+``datagen.writer.write_frame``) and layout; scene JSONs and dataset.json are assembled from the
+frame records (several splits can be written into one root).
 
     make_tiny_dataset(root, n_frames=3, width=64, height=48, seed=0, split="train", with_raw=False)
 
@@ -20,6 +23,7 @@ import numpy as np
 import trimesh
 
 from datagen import layout
+from datagen.assets import ObjectModel, model_from_mesh, write_models
 from datagen.spec import CameraSpec, FrameRender, FrameSpec, InstanceSpec, LightingSpec, RenderSpec
 from datagen.writer import write_frame
 from polarimetry import inverse_model, ray_frames
@@ -36,50 +40,37 @@ def _rot(axis: str, deg: float) -> np.ndarray:
     )
 
 
-def tiny_meshes_mm() -> dict[int, trimesh.Trimesh]:
-    """The two models in mm, subdivided so each has a few hundred vertices (point-matching sets)."""
+def tiny_models() -> dict[int, ObjectModel]:
+    """The two models (mm, bounding-box centred, vertex normals split at creases, so each flat face
+    shades with its face normal), subdivided to a few hundred vertices (point-matching sets)."""
     box = trimesh.creation.box(extents=(60.0, 40.0, 30.0))
     cyl = trimesh.creation.cylinder(radius=20.0, height=50.0, sections=24)
     out = {}
-    for oid, m in ((OBJ_BOX, box), (OBJ_CYL, cyl)):
+    for oid, name, m in ((OBJ_BOX, "tiny_box", box), (OBJ_CYL, "tiny_cylinder", cyl)):
         v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=8.0)
-        out[oid] = trimesh.Trimesh(v, f, process=True)
+        mesh = trimesh.Trimesh(v, f, process=True)
+        out[oid] = model_from_mesh(name, mesh, prior_eta=PRIOR_ETA[oid], symmetries=_symmetries(oid))
     return out
 
 
-def _models_info(meshes: dict[int, trimesh.Trimesh]) -> dict[str, dict]:
-    info = {}
-    for oid, m in meshes.items():
-        lo, hi = m.bounds
-        v = m.vertices
-        diam = float(np.sqrt(((v[:, None] - v[None]) ** 2).sum(-1)).max())
-        e = {"diameter": diam}
-        for k, a in enumerate("xyz"):
-            e[f"min_{a}"], e[f"size_{a}"] = float(lo[k]), float(hi[k] - lo[k])
-        if oid == OBJ_BOX:
-            e["symmetries_discrete"] = [_rot(a, 180).reshape(-1).tolist() for a in "xyz"]
-        else:
-            e["symmetries_discrete"] = [_rot("x", 180).reshape(-1).tolist()]
-            e["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
-        info[str(oid)] = e
-    return info
+def tiny_meshes_mm() -> dict[int, trimesh.Trimesh]:
+    """The render meshes of ``tiny_models`` (what models/ stores and the ray caster hits)."""
+    return {oid: m.mesh_mm for oid, m in tiny_models().items()}
 
 
-def _write_models(root: Path, meshes: dict[int, trimesh.Trimesh]) -> None:
-    for oid, m in meshes.items():
-        data = m.export(file_type="ply", encoding="binary", vertex_normal=True)
-        layout.atomic_write_bytes(layout.model_path(root, oid), data)
-    layout.write_json(root / layout.MODELS_INFO, _models_info(meshes))
-    objects = {
-        str(oid): {
-            "name": name,
-            "material": {"type": "dielectric", "albedo": list(ALBEDO[oid])},
-            "transparent": False,
-            "prior_eta": PRIOR_ETA[oid],
-        }
-        for oid, name in ((OBJ_BOX, "tiny_box"), (OBJ_CYL, "tiny_cylinder"))
+def _symmetries(oid: int) -> dict:
+    if oid == OBJ_BOX:
+        return {"symmetries_discrete": [_rot(a, 180).reshape(-1).tolist() for a in "xyz"]}
+    return {
+        "symmetries_discrete": [_rot("x", 180).reshape(-1).tolist()],
+        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
     }
-    layout.write_json(root / layout.OBJECTS, objects)
+
+
+def _write_models(root: Path, models: dict[int, ObjectModel]) -> None:
+    """models/ through the generator's writer (PLY mm + normals, models_info.json, objects.json)."""
+    materials = {oid: {"type": "dielectric", "albedo": list(ALBEDO[oid])} for oid in models}
+    write_models(root, models, materials)
 
 
 def _poses(rng: np.random.Generator, n_frames: int) -> list[list[tuple[int, np.ndarray]]]:
@@ -132,7 +123,11 @@ def _ray_cast(meshes_mm, insts, K, width, height):
         closer = dist < best_t[ray]
         ray, tri, loc, dist = ray[closer], tri[closer], loc[closer], dist[closer]
         best_t[ray], index[ray] = dist, k
-        n = cam.face_normals[tri]
+        # shading normal: the PLY's vertex normals interpolated barycentrically (what a renderer uses)
+        bary = trimesh.triangles.points_to_barycentric(cam.triangles[tri], loc)
+        vn = np.asarray(m.vertex_normals)[m.faces[tri]] @ T[:3, :3].T  # (n, 3 corners, 3)
+        n = (bary[:, :, None] * vn).sum(1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
         n = np.where(((n * d[ray]).sum(1) > 0)[:, None], -n, n)  # face the camera
         normal[ray] = n
         p_obj_mm = (loc - T[:3, 3]) @ T[:3, :3] * 1e3
@@ -192,8 +187,9 @@ def make_tiny_dataset(
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    meshes = tiny_meshes_mm()
-    _write_models(root, meshes)
+    models = tiny_models()
+    meshes = {oid: m.mesh_mm for oid, m in models.items()}
+    _write_models(root, models)
     objects_info = layout.read_objects(root)
     K = tiny_K(width, height)
     sensor = None

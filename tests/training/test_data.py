@@ -10,17 +10,33 @@ import trimesh
 
 from datagen import layout
 from datagen.reader import DatasetReader
+from polarimetry import normal_priors, ray_frames
 from training.crops import crop_intrinsics
 from training.data import DeterministicSampler, PoseDataset, build_loader, collate
 from training.modalities import assemble_inputs
 from training.pose import allo_to_ego, rot6d_to_matrix, site_decode
 
-from .fixtures import OBJ_BOX, OBJ_CYL, make_tiny_dataset, tiny_meshes_mm
+from .fixtures import OBJ_BOX, OBJ_CYL, PRIOR_ETA, make_tiny_dataset, tiny_meshes_mm
 
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     return make_tiny_dataset(tmp_path_factory.mktemp("tiny"), n_frames=3, with_raw=True)
+
+
+def test_fixture_is_physically_consistent(tiny):
+    # pure diffuse Stokes: the diffuse prior recovers the stored normal up to the azimuth ambiguity
+    reader = DatasetReader(tiny)
+    cam = reader.camera("train", 0, 0)
+    d = ray_frames(cam["K"], cam["height"], cam["width"]).d
+    S, n = reader.stokes("train", 0, 0)[:3].mean(-1).astype(np.float64), reader.normals("train", 0, 0)
+    for g in reader.gt("train", 0, 0):
+        m = reader.mask_visib("train", 0, 0, g["gt_id"])
+        n_d, _, _ = normal_priors(S, PRIOR_ETA[g["obj_id"]], cam["K"])
+        n_alt = 2 * (n_d * d).sum(-1, keepdims=True) * d - n_d  # azimuth + pi
+        cos = np.maximum((n_d * n).sum(-1), (n_alt * n).sum(-1))[m]
+        assert m.sum() > 50 and np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.1
+        assert np.allclose(np.linalg.norm(n[m], axis=-1), 1, atol=1e-5) and ((n * d).sum(-1)[m] < 0).all()
 
 
 def test_one_sample_per_visible_instance(tiny):
