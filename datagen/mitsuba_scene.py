@@ -33,6 +33,7 @@ FAR_CLIP_M = 1e4
 INSTANCE_KEY = "instance_{:04d}"
 SHAPE_KEY = "shape_{:04d}"
 EMITTER_KEY = "emitter_{:04d}"
+ENVIRONMENT_EMITTERS = {"envmap", "constant"}
 
 
 def require_variant(variant: str) -> None:
@@ -207,10 +208,16 @@ def scene_dict(spec: FrameSpec) -> dict:
     env = envmap_dict(spec.lighting)
     if env is not None:
         d["envmap"] = env
+    n_env = int(env is not None)
     for k, em in enumerate(spec.lighting.emitters):
         if not isinstance(em, dict) or "type" not in em:
             raise ValueError(
                 f"lighting.emitters[{k}]: expected a Mitsuba emitter or shape dict with a 'type'"
+            )
+        n_env += em["type"] in ENVIRONMENT_EMITTERS
+        if n_env > 1:  # Mitsuba allows one environment emitter per scene
+            raise ValueError(
+                f"lighting.emitters[{k}]: a second environment emitter ({em['type']}); at most one"
             )
         d[EMITTER_KEY.format(k)] = _to_mitsuba(em)
     return d

@@ -90,7 +90,9 @@ def _stokes_from_film(chans: dict[str, np.ndarray], camera: str) -> np.ndarray:
         raise RuntimeError(f"Mitsuba film lacks Stokes channels {missing}; got {sorted(chans)}")
     S = np.stack([np.stack([chans[n] for n in row], axis=-1) for row in STOKES_NAMES], axis=0)
     S = S.astype(np.float32) * MITSUBA_TO_PROJECT_SIGN[:, None, None, None]
-    return S if camera == "srgb" else stokes_srgb_to_camera(S, camera).astype(np.float32)
+    if camera == "srgb":
+        return S
+    return stokes_srgb_to_camera(S.astype(np.float64), camera).astype(np.float32)  # float64: exact to float32
 
 
 @lru_cache(maxsize=64)
@@ -130,41 +132,91 @@ def pixel_rays_cam(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _instance_lookup(scene, n_instances: int):
-    """[(instance index, ShapePtr)] of the loaded instance shapes."""
-    import mitsuba as mi
-
-    keys = {INSTANCE_KEY.format(i): i for i in range(n_instances)}
-    out = [(keys[s.id()], mi.ShapePtr(s)) for s in scene.shapes() if s.id() in keys]
-    if len(out) != n_instances:
-        raise RuntimeError(f"scene has {len(out)} of {n_instances} instance shapes")
-    return out
-
-
-def _instance_index(si, lookup):
+def _instance_ids(scene, n_instances: int) -> np.ndarray:
+    """Registry id of each instance's loaded shape (what ``si.shape`` holds per ray), (N,) int64."""
     import drjit as dr
     import mitsuba as mi
 
-    idx = dr.full(mi.Int32, -1, dr.width(si.t))
-    for i, ptr in lookup:
-        idx = dr.select(si.shape == ptr, i, idx)
-    return idx
+    keys = {INSTANCE_KEY.format(i): i for i in range(n_instances)}
+    ids = np.full(n_instances, -1, dtype=np.int64)
+    for s in scene.shapes():
+        if s.id() in keys:
+            ids[keys[s.id()]] = int(np.array(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s)))[0])
+    if np.any(ids < 0):
+        raise RuntimeError(f"scene lacks instance shapes {np.nonzero(ids < 0)[0].tolist()}")
+    return ids
 
 
-def _np3(v) -> np.ndarray:
-    return np.array(v, dtype=np.float64).reshape(3, -1).T
+def _index_of(shape_id: np.ndarray, inst_ids: np.ndarray) -> np.ndarray:
+    """Per-ray instance index (-1: miss or not an instance) from per-ray shape registry ids."""
+    lut = np.full(int(max(inst_ids.max(initial=0), shape_id.max(initial=0))) + 1, -1, dtype=np.int32)
+    lut[inst_ids] = np.arange(len(inst_ids), dtype=np.int32)
+    return lut[shape_id]
+
+
+def _cast(scene, o_w: np.ndarray, d_w: np.ndarray):
+    """Preliminary intersections (no shape code in the kernel, so it is cached across scenes).
+
+    Returns (shape registry id (0 = miss), t, prim_index, prim_uv (R, 2)) as numpy.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    ray = mi.Ray3f(mi.Point3f(*o_w.T.astype(np.float32)), mi.Vector3f(*d_w.T.astype(np.float32)))
+    pi = scene.ray_intersect_preliminary(ray)
+    sid = dr.reinterpret_array(mi.UInt32, pi.shape)
+    dr.eval(sid, pi.t, pi.prim_index, pi.prim_uv)
+    sid = np.array(sid, dtype=np.int64)
+    t = np.where(sid > 0, np.array(pi.t, dtype=np.float64), 0.0)
+    return (
+        sid,
+        t,
+        np.array(pi.prim_index, dtype=np.int64),
+        np.array(pi.prim_uv, dtype=np.float64).reshape(2, -1).T,
+    )
+
+
+def _mesh_buffers(scene, n_instances: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(faces (F, 3), world vertex positions (V, 3), world vertex normals (V, 3)) of each loaded instance."""
+    import mitsuba as mi
+
+    params = mi.traverse(scene)
+    out = []
+    for i in range(n_instances):
+        key = INSTANCE_KEY.format(i)
+        F = np.array(params[f"{key}.faces"], dtype=np.int64).reshape(-1, 3)
+        V = np.array(params[f"{key}.vertex_positions"], dtype=np.float64).reshape(-1, 3)
+        n_key = f"{key}.vertex_normals"
+        N = np.array(params[n_key], dtype=np.float64).reshape(-1, 3) if n_key in params else None
+        out.append((F, V, N))
+    return out
+
+
+def _surface_normals(F, V, N, prim: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mitsuba's shading normal (barycentric vertex normals, b0 = 1 - u - v) and geometric normal."""
+    f = F[prim]
+    p0, p1, p2 = V[f[:, 0]], V[f[:, 1]], V[f[:, 2]]
+    n_geo = np.cross(p1 - p0, p2 - p0)
+    n_geo /= np.maximum(np.linalg.norm(n_geo, axis=1, keepdims=True), 1e-300)
+    if N is None:  # no vertex normals: Mitsuba shades with the face normal
+        return n_geo, n_geo
+    b1, b2 = uv[:, :1], uv[:, 1:]
+    n_sh = (1.0 - b1 - b2) * N[f[:, 0]] + b1 * N[f[:, 1]] + b2 * N[f[:, 2]]
+    n_sh /= np.maximum(np.linalg.norm(n_sh, axis=1, keepdims=True), 1e-300)
+    return n_sh, n_geo
 
 
 def ground_truth(scene, spec: FrameSpec) -> dict:
     """Pixel-centre ray casts: visible index, amodal masks, depth, normals, NOCS. See module docstring.
 
+    Only preliminary intersections run in Dr.Jit (t, shape, triangle, barycentrics); normals are
+    interpolated here from the loaded meshes' own buffers exactly as Mitsuba shades (verified
+    against ``scene.ray_intersect`` in the tests), so no kernel is recompiled per scene.
+
     Shape:
         visib_index (H, W) int32, amodal_masks (N, H, W) bool, depth_m (H, W) float32,
         normals_cam (H, W, 3) float32, nocs (H, W, 3) float32.
     """
-    import drjit as dr
-    import mitsuba as mi
-
     cam = spec.camera
     K = check_camera(cam)
     W, H, N = int(cam.width), int(cam.height), len(spec.instances)
@@ -172,69 +224,66 @@ def ground_truth(scene, spec: FrameSpec) -> dict:
     R_wc, o_w = T_wc[:3, :3], T_wc[:3, 3]
     d_cam = pixel_rays_cam(K, W, H)
     d_w = d_cam @ R_wc.T
-    ray = mi.Ray3f(
-        mi.Point3f(*[np.full(W * H, c, dtype=np.float32) for c in o_w]),
-        mi.Vector3f(*d_w.T.astype(np.float32)),
-    )
-    lookup = _instance_lookup(scene, N)
+    inst_ids = _instance_ids(scene, N)
+    meshes = _mesh_buffers(scene, N)
 
-    si = scene.ray_intersect(ray)
-    hit = np.array(si.is_valid(), dtype=bool)
-    t = np.array(si.t, dtype=np.float64)
-    vis = np.array(_instance_index(si, lookup), dtype=np.int32)
-    vis[~hit] = -1
-    depth = np.where(hit, t * d_cam[:, 2], 0.0)
-    n_sh = _np3(si.sh_frame.n)
-    n_geo = _np3(si.n)
-    back = (n_geo * d_w).sum(1) > 0  # a back face was hit: the renderer's shading frame faces away
-    n_sh = np.where(back[:, None], -n_sh, n_sh)
-    n_cam = n_sh @ R_wc
-    n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
-    on_obj = vis >= 0
-    normals = np.where(on_obj[:, None], n_cam, 0.0)
-
+    sid, t, prim, uv = _cast(scene, np.broadcast_to(o_w, d_w.shape), d_w)
+    hit = sid > 0
+    vis = _index_of(sid, inst_ids)
+    depth = t * d_cam[:, 2]
+    normals = np.zeros((W * H, 3))
     nocs = np.zeros((W * H, 3))
-    p_w = o_w + np.where(hit, t, 0.0)[:, None] * d_w
+    p_w = o_w + t[:, None] * d_w
     for i, inst in enumerate(spec.instances):
         m = vis == i
         if not m.any():
             continue
+        n_sh, n_geo = _surface_normals(*meshes[i], prim[m], uv[m])
+        back = (n_geo * d_w[m]).sum(1) > 0  # back face hit: flip so the stored normal faces the camera
+        normals[m] = np.where(back[:, None], -n_sh, n_sh) @ R_wc
         T_wo = np.asarray(inst.T_world_obj, dtype=np.float64)
         p_obj_mm = (p_w[m] - T_wo[:3, 3]) @ T_wo[:3, :3] * 1e3
         mn, size = model_box_mm(inst.mesh_path, inst.obj_id)
         nocs[m] = np.clip((p_obj_mm - mn) / np.where(size > 0, size, 1.0), 0.0, 1.0)
 
-    # amodal: follow every ray through all surfaces; each instance it crosses owns the pixel
+    # amodal: follow each ray through every surface behind its first hit (only rays still hitting)
     amodal = np.zeros((N, W * H), dtype=bool)
-    pix = np.arange(W * H)
-    amodal[vis[on_obj], pix[on_obj]] = True
-    active = mi.Bool(hit)
-    layers = 1
-    while layers < MAX_GT_LAYERS and dr.any(active):
-        ray = si.spawn_ray(ray.d)
-        si = scene.ray_intersect(ray, active)
-        active = active & si.is_valid()
-        idx = np.array(dr.select(active, _instance_index(si, lookup), -1), dtype=np.int32)
+    on_obj = vis >= 0
+    amodal[vis[on_obj], np.nonzero(on_obj)[0]] = True
+    rays = np.nonzero(hit)[0]
+    o_cur, t_cur = np.broadcast_to(o_w, d_w.shape)[rays], t[rays]
+    layers, capped = 1, False
+    while N and rays.size:
+        if layers >= MAX_GT_LAYERS:
+            capped = True
+            break
+        # restart just past the last hit: 10 um + 1e-6 relative clears float32 self-intersection
+        o_cur = o_cur + (t_cur + 1e-5 + 1e-6 * t_cur)[:, None] * d_w[rays]
+        sid, t_cur, _, _ = _cast(scene, o_cur, d_w[rays])
+        idx = _index_of(sid, inst_ids)
         m = idx >= 0
-        amodal[idx[m], pix[m]] = True
+        amodal[idx[m], rays[m]] = True
+        keep = sid > 0
+        rays, o_cur, t_cur = rays[keep], o_cur[keep], t_cur[keep]
         layers += 1
     return {
-        "visib_index": vis.reshape(H, W),
+        "visib_index": vis.reshape(H, W).astype(np.int32),
         "amodal_masks": amodal.reshape(N, H, W),
         "depth_m": depth.reshape(H, W).astype(np.float32),
         "normals_cam": normals.reshape(H, W, 3).astype(np.float32),
         "nocs": nocs.reshape(H, W, 3).astype(np.float32),
         "layers": layers,
-        "layers_capped": bool(layers >= MAX_GT_LAYERS and dr.any(active)),
+        "layers_capped": capped,
     }
 
 
 def T_cam_obj_all(spec: FrameSpec) -> np.ndarray:
     """(N, 4, 4) float64 poses, translation in metres: inv(T_world_cam) @ T_world_obj."""
     T_cw = np.linalg.inv(np.asarray(spec.camera.T_world_cam, dtype=np.float64))
-    return np.stack([T_cw @ np.asarray(i.T_world_obj, dtype=np.float64) for i in spec.instances]).reshape(
-        len(spec.instances), 4, 4
-    )
+    out = np.zeros((len(spec.instances), 4, 4))
+    for i, inst in enumerate(spec.instances):
+        out[i] = T_cw @ np.asarray(inst.T_world_obj, dtype=np.float64)
+    return out
 
 
 def render_frame(spec: FrameSpec, threads: int | None = None, camera: str = DEFAULT_CAMERA) -> FrameRender:

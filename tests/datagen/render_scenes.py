@@ -22,7 +22,13 @@ def sphere_ply(tmp: Path, radius_mm: float = 40.0, subdiv: int = 5, name: str = 
 
 
 def box_ply(tmp: Path, extents_mm=(60.0, 40.0, 30.0), name: str = "box.ply") -> Path:
-    return write_ply_mm(tmp / name, trimesh.creation.box(extents=extents_mm))
+    """A flat-shaded box: vertices split per face so vertex normals = face normals (sharp edges)."""
+    box = trimesh.creation.box(extents=extents_mm)
+    box.unmerge_vertices()
+    flat = trimesh.Trimesh(
+        box.vertices, box.faces, vertex_normals=np.repeat(box.face_normals, 3, 0), process=False
+    )
+    return write_ply_mm(tmp / name, flat)
 
 
 def look_at_cv(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
