@@ -9,8 +9,9 @@ rotations only, mirror symmetries are not listed):
 
 - cup: ceramic mug Ø80 x 95 mm, 4 mm wall, open cavity, C-handle. The handle breaks the
   rotational symmetry: no symmetry.
-- teapot: solid glazed body of revolution with lid seam, domed lid and knob, a swept spout and a
-  C-handle (about 205 mm from spout tip to handle). The interior is not modelled (opaque).
+- teapot: solid glazed body of revolution with lid seam, domed lid and knob, a swept spout with a
+  blind bore and a C-handle (about 205 mm from spout tip to handle). The interior is not
+  modelled (opaque glaze).
   No symmetry.
 - can: 330/355 ml drink can Ø66 x 122 mm with domed base, standing ring, necked shoulder, seam
   bead and recessed lid panel, as a closed solid. The **pull tab is not modelled**: it is a few
@@ -146,12 +147,18 @@ def build_teapot():
     spout_path = _spline([(-48, 36), (-70, 46), (-85, 66), (-96, 90), (-104, 108)], 56)
     taper = np.linspace(15.0, 5.5, len(spout_path))
     spout = g.sweep_planar(spout_path, taper, taper, m=32)
+    # the spout's bore: a blind hole from the tip (2.2 mm wall) into the body
+    tangent = spout_path[-1] - spout_path[-2]
+    tangent /= np.linalg.norm(tangent)
+    bore_path = np.concatenate([spout_path[10:], spout_path[-1] + np.outer([2.0, 4.0, 6.0], tangent)])
+    bore_r = np.concatenate([taper[10:], np.full(3, taper[-1])]) - 2.2
+    bore = g.sweep_planar(bore_path, bore_r, bore_r, m=32)
     handle_path = _spline(
         [(44, 98), (62, 103), (80, 99), (90, 82), (90, 56), (82, 37), (70, 28), (58, 25)], 64
     )
     ones = np.ones(len(handle_path))
     handle = g.sweep_planar(handle_path, 7.0 * ones, 5.0 * ones, m=32, exponent=2.4)
-    return g.union([body, spout, handle])
+    return g.union([body, spout, handle], minus=[bore])
 
 
 def build_can():

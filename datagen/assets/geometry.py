@@ -121,20 +121,29 @@ def sweep_planar(
     return closed_tube(rings, P[0], P[-1])
 
 
-def union(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Exact boolean union of closed meshes (manifold3d). Shape: list of (V, F) -> (V, F)."""
+def union(parts: list[tuple[np.ndarray, np.ndarray]], minus: list[tuple[np.ndarray, np.ndarray]] = ()):
+    """Exact boolean union of closed meshes, minus the union of ``minus`` (manifold3d).
+
+    Shape: lists of (V, F) -> (V, F).
+    """
     import manifold3d as m3d
 
-    solids = []
-    for V, F in parts:
-        s = m3d.Manifold(m3d.Mesh64(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.uint64)))
-        if s.status() != m3d.Error.NoError:
-            raise ValueError(f"union: input part is not a closed manifold ({s.status()})")
-        solids.append(s)
-    out = m3d.Manifold.batch_boolean(solids, m3d.OpType.Add).to_mesh64()
-    return np.asarray(out.vert_properties, np.float64)[:, :3].copy(), np.asarray(
-        out.tri_verts, np.int64
-    ).copy()
+    def solids(meshes):
+        out = []
+        for V, F in meshes:
+            mesh = m3d.Mesh64(np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.uint64))
+            s = m3d.Manifold(mesh)
+            if s.status() != m3d.Error.NoError:
+                raise ValueError(f"union: input part is not a closed manifold ({s.status()})")
+            out.append(s)
+        return out
+
+    result = m3d.Manifold.batch_boolean(solids(parts), m3d.OpType.Add)
+    if minus:
+        result = result - m3d.Manifold.batch_boolean(solids(minus), m3d.OpType.Add)
+    out = result.to_mesh64()
+    V = np.asarray(out.vert_properties, np.float64)[:, :3].copy()
+    return V, np.asarray(out.tri_verts, np.int64).copy()
 
 
 def crease_normals(V: np.ndarray, F: np.ndarray, crease_deg: float = DEFAULT_CREASE_DEG):

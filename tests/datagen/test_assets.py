@@ -455,3 +455,26 @@ def test_builtin_ply_bytes_identical_across_processes(models):
     )
     here = [hashlib.sha256(ply_bytes(models[n].mesh_mm)).hexdigest() for n in NAMES]
     assert out.stdout.split() == here
+
+
+def test_bottle_is_a_thick_walled_vessel_and_cup_is_hollow(models):
+    """The bottle's inner surface is modelled: its cavity is outside the solid, its wall >= 3 mm."""
+    bottle = models["bottle"].solid_mm()
+    z0 = bottle.bounds[0][2]
+    inside = bottle.contains([[0, 0, z0 + 125], [33.5, 0, z0 + 100], [0, 0, z0 + 6], [0, 0, z0 + 2]])
+    assert inside.tolist() == [False, True, True, False]  # cavity, wall, base glass, punt
+    mesh = models["bottle"].mesh_mm
+    sel = np.random.default_rng(2).choice(len(mesh.vertices), 1500, replace=False)
+    n = np.asarray(mesh.vertex_normals)[sel]
+    origin = mesh.vertices[sel] - 1e-3 * n
+    loc, idx, _ = mesh.ray.intersects_location(origin, -n, multiple_hits=False)
+    wall = np.linalg.norm(loc - origin[idx], axis=1)
+    assert len(idx) == len(sel) and wall.min() >= 2.95
+    cup = models["cup"].solid_mm()
+    axis_x = cup.bounds[0][0] + 40.0  # the body's axis (the handle sticks out towards +x)
+    zc = cup.bounds[0][2]
+    assert cup.contains([[axis_x, 0, zc + 50], [axis_x + 38, 0, zc + 50], [axis_x, 0, zc + 5]]).tolist() == [
+        False,
+        True,
+        True,
+    ]
