@@ -173,6 +173,7 @@ class Trainer:
             self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.step, self.epoch, self.epoch_step, self.best = 0, 0, 0, None
+        self.validated = False
         if self.resume_state is not None:
             self._load_state(self.resume_state)
         self.net = self.model
@@ -320,7 +321,7 @@ class Trainer:
             if bar is not None:
                 bar.close()
         self.save("last.pt")
-        if self.best is None:
+        if not self.validated:  # a run shorter than an epoch still gets a best.pt
             self._validate_and_keep_best(last)
         if self.writer is not None:
             self.writer.close()
@@ -374,6 +375,7 @@ class Trainer:
         }
 
     def _validate_and_keep_best(self, last: dict) -> None:
+        self.validated = True
         if not self.dist.main:
             if self.dist.world > 1:
                 dist.barrier()

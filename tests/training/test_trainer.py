@@ -1,0 +1,165 @@
+"""Teacher training loop: loss goes down, exact resume, checkpoint format and errors, logs, the CLI."""
+
+import json
+
+import pytest
+import torch
+
+from polar6d.cli import main as cli_main
+from training.checkpoint import CheckpointError, load_checkpoint
+from training.config import resolve
+from training.modalities import assemble_inputs
+from training.trainer import Trainer, lr_at
+
+from .fixtures import make_tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny"), n_frames=4)  # 8 instances, 7-8 visible enough
+    make_tiny_dataset(root, n_frames=2, seed=5, split="val")
+    return root
+
+
+def _cfg(**ov):
+    base = {"train.batch_size": 2, "train.device": "cpu", "train.threads": 1, "model.modality": "polrgb+phyn"}
+    return resolve("tiny", {**base, **ov})
+
+
+def _params(model):
+    return torch.cat([p.detach().flatten() for p in model.state_dict().values() if p.is_floating_point()])
+
+
+def test_training_steps_reduce_the_loss_on_a_batch(data, tmp_path):
+    tr = Trainer(_cfg(**{"train.max_steps": 100}), data, tmp_path / "run", progress=False)
+    raw = next(iter(tr._loader(0, 0)))
+    batch = assemble_inputs(raw, "polrgb+phyn", "cpu")
+
+    def loss_now():
+        tr.model.train()
+        with torch.no_grad():
+            out = tr.model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
+        from training.losses import teacher_losses, total_loss
+
+        return float(total_loss(teacher_losses(out, batch, True), tr.cfg.loss)[0])
+
+    before = loss_now()
+    for _ in range(4):
+        tr.train_step(batch)
+    after = loss_now()
+    assert after < 0.9 * before, (before, after)
+
+
+def test_schedule_warmup_cosine_and_step():
+    cfg = resolve("cpu-small").optim
+    assert lr_at(0, 1000, cfg) == pytest.approx(cfg.lr * 0.01)
+    assert lr_at(cfg.warmup_steps, 1000, cfg) == pytest.approx(cfg.lr)
+    assert lr_at(1000, 1000, cfg) == pytest.approx(0.0, abs=1e-12)
+    mid = cfg.warmup_steps + (1000 - cfg.warmup_steps) // 2
+    assert lr_at(mid, 1000, cfg) == pytest.approx(cfg.lr * 0.5, rel=1e-2)
+    paper = resolve("paper").optim
+    assert lr_at(10_000, 40_000, paper) == pytest.approx(paper.lr * 0.5)  # 1/4 of the run: first halving
+    assert lr_at(39_999, 40_000, paper) == pytest.approx(paper.lr * 0.125)
+
+
+def test_interrupted_and_resumed_equals_uninterrupted(data, tmp_path):
+    cfg = _cfg(**{"train.max_steps": 6})
+    full = Trainer(cfg, data, tmp_path / "full", progress=False)
+    full.fit()
+    assert full.steps_per_epoch < 6  # the run crosses an epoch boundary
+    part = Trainer(_cfg(**{"train.max_steps": 6}), data, tmp_path / "part", stop_after=3, progress=False)
+    part.fit()
+    assert part.step == 3 and part.epoch_step == 3 % part.steps_per_epoch
+    with pytest.raises(CheckpointError, match="--resume"):
+        Trainer(_cfg(**{"train.max_steps": 6}), data, tmp_path / "part", progress=False)
+    resumed = Trainer(_cfg(**{"train.max_steps": 6}), data, tmp_path / "part", resume=True, progress=False)
+    assert resumed.step == 3
+    resumed.fit()
+    assert resumed.step == 6
+    diff = (_params(full.model) - _params(resumed.model)).abs().max().item()
+    assert diff <= 1e-6, diff
+    # and a model that skipped the resume differs: the comparison can fail
+    assert (_params(full.model) - _params(part.model)).abs().max().item() > 1e-4
+    a = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "part" / "checkpoints" / "last.pt")
+    for k in a["optimizer"]["state"]:
+        torch.testing.assert_close(
+            a["optimizer"]["state"][k]["exp_avg"], b["optimizer"]["state"][k]["exp_avg"]
+        )
+    lines = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in lines if "loss" in r]
+    assert [r["step"] for r in train] == list(range(1, 7))
+    for key in (
+        "lr",
+        "epoch",
+        "samples_per_s",
+        "time_data",
+        "time_inputs",
+        "time_compute",
+        "loss_rot",
+        "loss_normal",
+    ):
+        assert key in train[0]
+    assert abs(train[0]["time_data"] + train[0]["time_inputs"] + train[0]["time_compute"] - 1) < 1e-6
+    assert any("val_add_s_recall" in r for r in lines)  # the val split was scored each epoch
+    assert (tmp_path / "full" / "checkpoints" / "best.pt").is_file()
+    assert json.loads((tmp_path / "full" / "config.json").read_text())["model"]["num_classes"] == 2
+    assert any((tmp_path / "full" / "tb").iterdir())
+
+
+def test_checkpoint_is_weights_only_and_complete(data, tmp_path):
+    tr = Trainer(_cfg(**{"train.max_steps": 1}), data, tmp_path / "run", progress=False)
+    tr.fit()
+    path = tmp_path / "run" / "checkpoints" / "last.pt"
+    state = torch.load(path, weights_only=True)
+    for key in ("config", "model", "optimizer", "step", "epoch", "epoch_step", "rng", "best"):
+        assert key in state
+    assert state["step"] == 1 and isinstance(state["rng"]["torch"], torch.Tensor)
+    assert state["config"]["model"]["modality"] == "polrgb+phyn"
+    assert torch.load(tmp_path / "run" / "checkpoints" / "best.pt", weights_only=True)["step"] == 1
+
+
+def test_corrupt_and_mismatched_checkpoints(data, tmp_path):
+    run = tmp_path / "run"
+    Trainer(_cfg(**{"train.max_steps": 1}), data, run, progress=False).fit()
+    last = run / "checkpoints" / "last.pt"
+    with pytest.raises(CheckpointError, match=r"model\.modality.*'polrgb\+phyn'.*'rgb'"):
+        Trainer(
+            _cfg(**{"model.modality": "rgb", "train.max_steps": 2}), data, run, resume=True, progress=False
+        )
+    with pytest.raises(CheckpointError, match="preset"):
+        cfg = resolve("cpu-small", {"train.device": "cpu"})
+        Trainer(cfg, data, run, resume=True, progress=False)
+    data_bytes = last.read_bytes()
+    last.write_bytes(data_bytes[: len(data_bytes) // 2])
+    with pytest.raises(CheckpointError, match=str(last).replace("\\", "/") + ".*corrupt"):
+        load_checkpoint(last)
+    torch.save({"model": {}}, last)
+    with pytest.raises(CheckpointError, match="not a polar6d teacher checkpoint"):
+        load_checkpoint(last)
+    with pytest.raises(CheckpointError, match="nothing to resume"):
+        Trainer(_cfg(), data, tmp_path / "empty", resume=True, progress=False)
+
+
+def test_cli_pretrain_runs_resumes_and_rejects_bad_input(data, tmp_path, capsys):
+    out = tmp_path / "cli"
+    common = ["pretrain", "--data", str(data), "--out", str(out), "--device", "cpu", "--no-progress"]
+    args = common + ["--preset", "tiny", "--batch-size", "2", "--max-steps", "2", "--modality", "rgb"]
+    assert cli_main(args + ["--no-normals", "--threads", "1"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["model"]["modality"] == "rgb" and cfg["model"]["use_normals"] is False
+    # resume with a longer run keeps the run's config (no need to repeat --modality / --no-normals)
+    assert cli_main(common + ["--resume", "--max-steps", "3"]) == 0
+    assert load_checkpoint(out / "checkpoints" / "last.pt")["step"] == 3
+    capsys.readouterr()
+    assert cli_main(common + ["--resume", "--modality", "polrgb"]) == 2
+    assert "model.modality" in capsys.readouterr().err
+    assert (
+        cli_main(
+            ["pretrain", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "x"), "--preset", "tiny"]
+        )
+        == 2
+    )
+    assert "nope" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert cli_main(common[:4] + [str(tmp_path / "y"), "--preset", "tiny", "--set", "model.stages=9"]) == 2
+    assert "model.stages" in capsys.readouterr().err
