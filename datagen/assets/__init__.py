@@ -19,7 +19,6 @@ from datagen.assets.model import (
     diameter_mm,
     model_from_mesh,
     models_info_entry,
-    symmetry_transforms,
 )
 from datagen.assets.poses import sample_surface_points, stable_poses
 
@@ -39,7 +38,6 @@ __all__ = [
     "ply_bytes",
     "sample_surface_points",
     "stable_poses",
-    "symmetry_transforms",
     "welded",
     "write_models",
 ]

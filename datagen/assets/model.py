@@ -92,23 +92,3 @@ def models_info_entry(model: ObjectModel) -> dict:
         if model.symmetries.get(key):
             info[key] = model.symmetries[key]
     return info
-
-
-def symmetry_transforms(symmetries: dict, continuous_steps: int = 36) -> np.ndarray:
-    """All symmetry transforms of a model, identity first (as bop_toolkit enumerates them).
-
-    Continuous symmetries are discretised into ``continuous_steps`` rotations about the axis
-    (through ``offset``), combined with each discrete one. Shape: -> (S, 4, 4), t in mm.
-    """
-    disc = [np.eye(4)] + [
-        np.asarray(m, np.float64).reshape(4, 4) for m in symmetries.get("symmetries_discrete", [])
-    ]
-    cont = [np.eye(4)]
-    for sym in symmetries.get("symmetries_continuous", []):
-        axis = np.asarray(sym["axis"], np.float64)
-        axis = axis / np.linalg.norm(axis)
-        offset = np.asarray(sym.get("offset", [0, 0, 0]), np.float64)
-        for k in range(1, continuous_steps):
-            R = trimesh.transformations.rotation_matrix(2 * np.pi * k / continuous_steps, axis, offset)
-            cont.append(R)
-    return np.stack([c @ d for d in disc for c in cont])

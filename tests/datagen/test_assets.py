@@ -23,11 +23,11 @@ from datagen.assets import (
     ply_bytes,
     sample_surface_points,
     stable_poses,
-    symmetry_transforms,
     write_models,
 )
 from datagen.assets import geometry as g
 from datagen.assets.builtin import SEGMENTS
+from eval.symmetry import symmetry_transforms
 
 NAMES = sorted(BUILTIN_OBJECTS)
 
@@ -166,11 +166,14 @@ def test_declared_symmetries_map_mesh_onto_itself(models, name):
     mesh = models[name].mesh_mm
     v = np.asarray(mesh.vertices)
     tree = cKDTree(v)
-    syms = symmetry_transforms(models[name].symmetries, continuous_steps=SEGMENTS)
-    assert np.allclose(syms[0], np.eye(4))
+    # bop_toolkit's expansion, with the continuous step equal to the tessellation step
+    sym_R, sym_t = symmetry_transforms(
+        models[name].symmetries, max_sym_disc_step=np.pi / SEGMENTS * (1 + 1e-9)
+    )
+    assert np.allclose(sym_R[0], np.eye(3))
     # continuous symmetry discretised at the tessellation step, and discrete ones: vertices map to vertices
-    for T in syms[1:]:
-        d, _ = tree.query(v @ T[:3, :3].T + T[:3, 3])
+    for R, t in zip(sym_R[1:], sym_t[1:]):
+        d, _ = tree.query(v @ R.T + t)
         assert d.max() <= 0.01, (name, d.max())
     if models[name].symmetries.get("symmetries_continuous"):
         # any angle: the surface moves by at most the facets' chord sag
