@@ -1,0 +1,116 @@
+"""polar6d predict: BOP CSV + ROI npz that eval reads, GT-box and detection modes, pose decoding."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from datagen import layout
+from eval.results import check_roi_alignment, read_bop_results, read_roi_npz, roi_npz_path
+from polar6d.cli import main as cli_main
+from training.config import resolve
+from training.data import PoseDataset, build_loader
+from training.predict import decode_pose, pose_errors
+from training.trainer import Trainer
+
+from .fixtures import make_tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = make_tiny_dataset(tmp_path_factory.mktemp("tiny"), n_frames=2)
+    run = tmp_path_factory.mktemp("run")
+    cfg = resolve(
+        "tiny", {"train.batch_size": 2, "train.max_steps": 1, "train.device": "cpu", "train.threads": 1}
+    )
+    Trainer(cfg, root, run, progress=False).fit()
+    return root, run / "checkpoints" / "last.pt"
+
+
+def test_decode_of_the_gt_encoding_recovers_the_gt_pose(trained):
+    root, _ = trained
+    ds = PoseDataset(root, "train", input_res=32, output_res=8, train=True, seed=3)  # DZI: off-centre ROIs
+    batch = next(iter(build_loader(ds, 4, shuffle=False, seed=0, epoch=0)))
+    R, t_m = decode_pose({"rot6d": batch["rot6d_allo"], "site": batch["site"]}, batch, 8)
+    torch.testing.assert_close(R, batch["R_cam_obj"].double(), atol=1e-5, rtol=0)
+    torch.testing.assert_close(t_m, batch["t_cam_obj_m"].double(), atol=1e-6, rtol=1e-5)
+    assert np.all(pose_errors(R, t_m, batch) < 1e-5)
+    wrong = pose_errors(R, t_m + torch.tensor([0.01, 0, 0], dtype=torch.float64), batch)
+    np.testing.assert_allclose(wrong[batch["sym_count"].numpy() == 1], 0.01, rtol=1e-4)
+
+
+def test_predict_gt_boxes_writes_csv_and_roi_that_eval_reads(trained, tmp_path):
+    root, ckpt = trained
+    out = tmp_path / "res" / "teacher.csv"
+    args = ["predict", "--checkpoint", str(ckpt), "--data", str(root), "--split", "train", "--no-progress"]
+    assert cli_main(args + ["--out", str(out), "--gt-boxes"]) == 0
+    est = read_bop_results(out)
+    roi = read_roi_npz(roi_npz_path(out))
+    check_roi_alignment(roi, est, roi_npz_path(out), out)
+    gt = layout.read_scene_gt_info(root, "train", 0)
+    n_visible = sum(
+        1 for im in gt.values() for g in im if g["visib_fract"] >= 0.1 and g["px_count_visib"] > 0
+    )
+    assert len(est) == n_visible > 0
+    for e in est:
+        np.testing.assert_allclose(e.R @ e.R.T, np.eye(3), atol=1e-6)
+        assert np.linalg.det(e.R) == pytest.approx(1.0, abs=1e-6) and e.score == 1.0
+        assert np.all(np.isfinite(e.t_mm))
+    assert roi.normals.shape == (len(est), 64, 64, 3) and roi.mask.shape == (len(est), 64, 64)
+    np.testing.assert_allclose(np.linalg.norm(roi.normals.astype(np.float32), axis=-1), 1.0, atol=2e-3)
+    assert np.all((roi.mask >= 0) & (roi.mask <= 1))
+    w = roi.roi_xyxy[:, 2] - roi.roi_xyxy[:, 0]
+    np.testing.assert_allclose(w, roi.roi_xyxy[:, 3] - roi.roi_xyxy[:, 1], rtol=1e-5)  # square ROIs
+    # the evaluator accepts both files
+    assert (
+        cli_main(
+            [
+                "evaluate",
+                "--data",
+                str(root),
+                "--split",
+                "train",
+                "--results",
+                str(out),
+                "--roi",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+
+
+def test_predict_with_detections_and_bad_inputs(trained, tmp_path, capsys):
+    root, ckpt = trained
+    info = layout.read_scene_gt_info(root, "train", 0)
+    gts = layout.read_scene_gt(root, "train", 0)
+    dets = [
+        {
+            "scene_id": 0,
+            "image_id": im,
+            "category_id": gts[im][k]["obj_id"],
+            "bbox": g["bbox_visib"],
+            "score": 0.7,
+        }
+        for im, lst in info.items()
+        for k, g in enumerate(lst)
+        if g["px_count_visib"] > 0
+    ]
+    det_path = tmp_path / "dets.json"
+    det_path.write_text(json.dumps(dets))
+    out = tmp_path / "det.csv"
+    base = ["predict", "--checkpoint", str(ckpt), "--data", str(root), "--split", "train", "--no-progress"]
+    assert cli_main(base + ["--out", str(out), "--detections", str(det_path)]) == 0
+    est = read_bop_results(out)
+    assert len(est) == len(dets) and all(e.score == pytest.approx(0.7) for e in est)
+    capsys.readouterr()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{**dets[0], "category_id": 99}]))
+    assert cli_main(base + ["--out", str(tmp_path / "bad.csv"), "--detections", str(bad)]) == 2
+    assert "99" in capsys.readouterr().err
+    assert not (tmp_path / "bad.csv").exists() and not roi_npz_path(tmp_path / "bad.csv").exists()
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(ckpt.read_bytes()[:1000])
+    assert cli_main(base + ["--out", str(tmp_path / "b.csv"), "--gt-boxes", "--checkpoint", str(broken)]) == 2
+    assert "broken.pt" in capsys.readouterr().err and not (tmp_path / "b.csv").exists()
