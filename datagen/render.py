@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from polarimetry import aolp, dolp, inverse_model
+from polarimetry import aolp, dolp, inverse_model, ray_frames
 from polarimetry.spectral import DEFAULT_CAMERA, stokes_srgb_to_camera
 
 from .mitsuba_scene import INSTANCE_KEY, check_camera, require_variant, scene_dict
@@ -125,11 +125,12 @@ def model_box_mm(mesh_path: str | Path, obj_id: int) -> tuple[np.ndarray, np.nda
 
 
 def pixel_rays_cam(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Unit rays d = normalise(K^-1 (u, v, 1)) at pixel centres, OpenCV camera frame. (H*W, 3) float64."""
-    v, u = np.mgrid[0:height, 0:width]
-    uv1 = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1).astype(np.float64)
-    d = uv1 @ np.linalg.inv(K).T
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    """Unit rays d = normalise(K^-1 (u, v, 1)) at pixel centres (``polarimetry.ray_frames``), row-major.
+
+    Shape:
+        -> (H * W, 3) float64, OpenCV camera frame.
+    """
+    return np.asarray(ray_frames(np.asarray(K, dtype=np.float64), height, width).d).reshape(-1, 3)
 
 
 def _instance_ids(scene, n_instances: int) -> np.ndarray:

@@ -141,5 +141,5 @@ def test_saturated_red_pplastic_violates_stokes_in_srgb_not_in_camera_rgb(tmp_pa
     tol = 1e-4 * np.percentile(r.stokes[0][m], 99)
     before = stokes_violation_rate(r.stokes, m, tol)
     after = stokes_violation_rate(stokes_srgb_to_camera(r.stokes), m, tol)
-    assert before > 1e-3, before
+    assert before > 0.02, before  # measured 10 % of pixel-channels
     assert after == 0.0, after
