@@ -392,13 +392,16 @@ def validate_render(
     S_sum = S.sum(-1)  # (4, H, W) channel-summed Stokes: the strongest polarisation signal
     rho = dolp(S_sum[:3], 0)
     phi = aolp(S_sum[:3], 0)
-    per, agree_all, count_all = {}, 0, 0
+    per, agree_all, count_all, inv_by_eta = {}, 0, 0, {}
     for i in range(len(spec.instances)):
         kind = str(material_kind_by_instance[i])
         m_obj = vis == i
         if kind not in OPAQUE_KINDS or not m_obj.any():
             continue
-        inv, valid = inverse_model(n, float(eta_by_instance[i]), K, return_valid=True)
+        eta = float(eta_by_instance[i])
+        if eta not in inv_by_eta:  # the AoLP depends on the normal only; one call per distinct eta
+            inv_by_eta[eta] = inverse_model(n, eta, K, return_valid=True)
+        inv, valid = inv_by_eta[eta]
         m = m_obj & valid & (rho > dolp_min)
         err_s = _angle_diff(phi, inv.aolp_s)
         err = err_s if kind in CONDUCTOR_KINDS else np.minimum(err_s, _angle_diff(phi, inv.aolp_d))
@@ -415,9 +418,9 @@ def validate_render(
         count_all += c
     frac = agree_all / count_all if count_all else float("nan")
     finite = bool(np.all(np.isfinite(S)))
-    s0_nonneg = bool(np.all(S[0] >= -noise_tol))
-    scale = float(np.percentile(S[0][vis >= 0], 99)) if np.any(vis >= 0) else 1.0
-    viol = stokes_violation_rate(S, vis >= 0, noise_tol * max(scale, 1e-12))
+    scale = max(float(np.percentile(S[0][vis >= 0], 99)) if np.any(vis >= 0) else 1.0, 1e-12)
+    s0_nonneg = bool(np.all(S[0] >= -noise_tol * scale))
+    viol = stokes_violation_rate(S, vis >= 0, noise_tol * scale)
     subset = bool(all(np.all(render.amodal_masks[i][vis == i]) for i in range(len(spec.instances))))
     ok = finite and s0_nonneg and subset and viol <= 1e-3 and (not count_all or frac >= min_agree)
     return {

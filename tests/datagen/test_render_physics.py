@@ -126,6 +126,11 @@ def test_validate_render_passes_pplastic_and_catches_wrong_normals(tmp_path):
     r.normals_cam = n
     bad = validate_render(r, spec, [1.5], ["pplastic"])
     assert not bad["ok"] and bad["aolp_agree_fraction"] < 0.5, bad
+    r.normals_cam = n @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], dtype=np.float32).T  # rotated back
+    assert validate_render(r, spec, [1.5], ["pplastic"])["ok"]
+    r.stokes[0, 0, 0, 0] = np.nan
+    nan = validate_render(r, spec, [1.5], ["pplastic"])
+    assert not nan["ok"] and not nan["finite"]
 
 
 def test_saturated_red_pplastic_violates_stokes_in_srgb_not_in_camera_rgb(tmp_path):
