@@ -1,0 +1,167 @@
+"""datagen.runner.generate: determinism across workers / executors / interruptions, resume, refusals.
+
+Every comparison is over the sha256 of *all* files of the dataset folder (hidden records included).
+The reference is TINY generated once with 2 local workers x 1 render thread.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from datagen import layout
+from datagen.runner import RUN_STATE, GenerateError, default_parallelism, generate, remove_temp_files
+from datagen.writer import record_path
+
+from .generate_fixtures import TINY, shared_dataset, tiny_config, tree_hashes, write_config
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return shared_dataset(tmp_path_factory)
+
+
+def test_reference_complete(reference):
+    cfg, root = reference
+    man = layout.read_json(root / layout.MANIFEST)
+    assert [(f["scene_id"], f["im_id"]) for f in man["frames"]] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert all(f["status"] == "ok" for f in man["frames"])
+    assert man["frames_planned"] == 4 and len(man["config_hash"]) == 64
+    assert man["sensor_camera"]["pattern"] == "IMX250MYR"
+    assert {"mitsuba", "drjit", "numpy", "torch"} <= set(man["packages"])
+    assert all(f["validation"]["finite"] for f in man["frames"])  # validate_render ran on every frame
+
+
+def test_one_worker_two_threads_identical(reference, tmp_path):
+    cfg, root = reference
+    res = generate(cfg, tmp_path / "ds", workers=1, render_threads=2, progress=False)
+    assert res.n_rendered == 4
+    assert tree_hashes(tmp_path / "ds") == tree_hashes(root)
+
+
+def test_ray_executor_identical(reference, tmp_path):
+    pytest.importorskip("ray")
+    cfg, root = reference
+    res = generate(cfg, tmp_path / "ds", workers=2, render_threads=1, executor="ray", progress=False)
+    assert res.n_rendered == 4
+    assert tree_hashes(tmp_path / "ds") == tree_hashes(root)
+
+
+def test_resume_and_repair(reference, tmp_path):
+    """A partial run (--frames 2) resumed; then a corrupted and a deleted file are found and redone."""
+    cfg, root = reference
+    out = tmp_path / "ds"
+    res = generate(cfg, out, frames=2, workers=0, progress=False)
+    assert (res.n_rendered, res.n_selected) == (2, 2)
+    assert len(layout.read_json(out / layout.MANIFEST)["frames"]) == 2
+    res = generate(cfg, out, workers=0, progress=False)
+    assert (res.n_resumed, res.n_rendered) == (2, 2)
+    assert tree_hashes(out) == tree_hashes(root)
+
+    pol = layout.frame_path(out, "train", 1, "pol", 0)
+    data = bytearray(pol.read_bytes())
+    data[100:120] = b"\0" * 20  # same size, different bytes
+    pol.write_bytes(bytes(data))
+    layout.instance_path(out, "train", 0, "mask_visib", 1, 0).unlink()
+    (out / "train/000000/rgb/.000001.png.abcd1234.png").write_bytes(b"half-written")  # a killed write
+    res = generate(cfg, out, workers=0, progress=False)
+    assert (res.n_resumed, res.n_rendered, res.n_redone) == (2, 2, 2)
+    assert tree_hashes(out) == tree_hashes(root)
+
+
+def test_refuses_other_config(reference, tmp_path):
+    cfg, root = reference
+    out = tmp_path / "ds"
+    shutil.copytree(root, out)
+    before = tree_hashes(out)
+    other = tiny_config(tmp_path, render={"spp": 2, "max_depth": 4})
+    with pytest.raises(GenerateError, match="config hash") as e:
+        generate(other, out, workers=0, progress=False)
+    theirs = layout.read_json(out / layout.MANIFEST)["config_hash"]
+    assert str(out) in str(e.value) and theirs in str(e.value)
+    with pytest.raises(GenerateError, match="config hash"):  # --seed changes the hash too
+        generate(cfg, out, seed=8, workers=0, progress=False)
+    assert tree_hashes(out) == before
+
+
+def test_refuses_foreign_folder(reference, tmp_path):
+    cfg, _ = reference
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(GenerateError, match="not empty"):
+        generate(cfg, tmp_path / "mine", workers=0, progress=False)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(GenerateError, match="not a folder"):
+        generate(cfg, tmp_path / "file", workers=0, progress=False)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"render": {"spp": 0}}, r"render\.spp"),
+        ({"objects": [{"obj_id": 1, "name": "mug"}]}, r"objects\[0\]\.name"),
+        ({"objects": [{"obj_id": 1, "mesh": "no.ply", "material": {"preset": "steel"}, "prior_eta": 2.0}]},
+         r"objects\[0\]\.mesh"),
+    ],
+)  # fmt: skip
+def test_bad_config_writes_nothing(tmp_path, change, match):
+    cfg = tiny_config(tmp_path, **change)
+    with pytest.raises(GenerateError, match=match):
+        generate(cfg, tmp_path / "out" / "ds", workers=0, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_options(reference, tmp_path):
+    cfg, _ = reference
+    for kw, match in [
+        ({"executor": "slurm"}, "executor"),
+        ({"frames": 0}, "frames"),
+        ({"workers": -1}, "workers"),
+        ({"render_threads": 0}, "render_threads"),
+        ({"validate": "some"}, "validate"),
+        ({"min_agreement": 1.5}, "min_agreement"),
+    ]:
+        with pytest.raises(GenerateError, match=match):
+            generate(cfg, tmp_path / "ds", progress=False, **kw)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_failed_sampling_is_recorded(tmp_path):
+    """A frame whose camera cannot see the objects is recorded as failed (deterministic), others proceed."""
+    cam = {**TINY["camera"], "min_object_px": 1000.0, "max_tries": 2}
+    cfg = write_config(tmp_path / "c.yaml", {**TINY, "camera": cam})
+    res = generate(cfg, tmp_path / "ds", frames=1, workers=0, progress=False)
+    assert res.n_failed == 1
+    man = layout.read_json(tmp_path / "ds" / layout.MANIFEST)
+    assert man["frames"][0]["status"] == "failed" and "SamplingError" in man["frames"][0]["error"]
+    assert not (tmp_path / "ds/train/000000/scene_gt.json").exists()
+    res = generate(cfg, tmp_path / "ds", frames=1, workers=0, progress=False)  # kept, not retried
+    assert (res.n_resumed, res.n_rendered, res.n_failed) == (1, 0, 1)
+
+
+def test_low_agreement_flag(reference, tmp_path):
+    cfg, root = reference
+    out = tmp_path / "ds"
+    shutil.copytree(root, out)
+    rec = json.loads(record_path(out, "train", 0, 0).read_text())
+    record_path(out, "train", 0, 0).unlink()  # redo one frame, with an impossible threshold
+    with pytest.raises(GenerateError, match="below the AoLP agreement threshold"):
+        generate(cfg, out, workers=0, min_agreement=1.0, fail_below=True, progress=False)
+    assert json.loads(record_path(out, "train", 0, 0).read_text()) == rec  # the frame itself was kept
+
+
+def test_remove_temp_files(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / ".x.png.k2j3h4g5.png").write_text("t")
+    (tmp_path / "a" / "x.png").write_text("keep")
+    (tmp_path / RUN_STATE).write_text("{}")
+    assert remove_temp_files([tmp_path]) == 1
+    assert sorted(p.name for p in tmp_path.rglob("*")) == sorted([RUN_STATE, "a", "x.png"])
+
+
+def test_default_parallelism():
+    assert default_parallelism(100, cpus=2) == (2, 1)
+    assert default_parallelism(1, cpus=2) == (1, 2)
+    assert default_parallelism(10, cpus=1) == (1, 1)
