@@ -68,6 +68,8 @@ def _overrides(args) -> dict:
         v = getattr(args, flag[2:].replace("-", "_"))
         if v is not None:
             ov[key] = v
+    if args.epochs is not None and args.max_steps is None:
+        ov["train.max_steps"] = None  # --epochs alone sets the run length, over a preset's max_steps
     if args.no_normals:
         ov["model.use_normals"] = False
     for item in args.set:

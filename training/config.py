@@ -203,7 +203,8 @@ def _cpu_small() -> PretrainConfig:
             pnp_fc=(256, 128),
         ),
         optim=OptimConfig(lr=2e-4, schedule="cosine", warmup_steps=50),
-        train=TrainConfig(batch_size=8, epochs=20, workers=1, log_every=10, ckpt_every=200),
+        # 1500 steps x 8 crops: ~35-45 min at the ~5-6 samples/s measured on 1 busy CPU core
+        train=TrainConfig(batch_size=8, epochs=20, max_steps=1500, workers=1, log_every=10, ckpt_every=200),
     )
 
 

@@ -122,7 +122,8 @@ class Trainer:
                 f"{last}: run directory already has a checkpoint; pass --resume or use a new --out"
             )
         t = cfg.train
-        self.dist = init_distributed("cuda" if pick_device(t.device, DistInfo()).type == "cuda" else "cpu")
+        kind = "cuda" if t.device == "cuda" or (t.device == "auto" and torch.cuda.is_available()) else "cpu"
+        self.dist = init_distributed(kind)
         self.device = pick_device(t.device, self.dist)
         if t.threads:
             torch.set_num_threads(t.threads)
@@ -229,6 +230,7 @@ class Trainer:
             num_workers=self.cfg.train.workers,
             start_batch=start_batch,
             drop_last=True,
+            pin_memory=self.device.type == "cuda",
         )
 
     def _autocast(self):
@@ -245,7 +247,7 @@ class Trainer:
         with self._autocast():
             out = self.net(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
         terms = teacher_losses(out, batch, m.use_normals)
-        check_finite(terms, self.step, batch)
+        check_finite(terms, self.step + 1, batch)  # 1-based, as in metrics.jsonl
         loss, means = total_loss(terms, self.cfg.loss)
         self.opt.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -335,7 +337,7 @@ class Trainer:
             return
         if self.dist.world > 1:  # log the mean over ranks of the rank-local losses
             keys = sorted(k for k in rec if k.startswith("loss"))
-            v = torch.tensor([rec[k] for k in keys], dtype=torch.float64)
+            v = torch.tensor([rec[k] for k in keys], dtype=torch.float64, device=self.device)  # nccl: on GPU
             dist.all_reduce(v)
             rec.update({k: float(x) / self.dist.world for k, x in zip(keys, v.tolist(), strict=True)})
         if not self.dist.main:

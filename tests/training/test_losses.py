@@ -21,6 +21,14 @@ from training.losses import (
 from training.pose import matrix_to_rot6d
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the test machine's cores are shared
+    yield
+    torch.set_num_threads(n)
+
+
 def rot(axis, angle):
     axis = torch.as_tensor(axis, dtype=torch.float64)
     axis = axis / axis.norm()

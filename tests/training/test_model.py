@@ -1,5 +1,7 @@
 """PPP-Net teacher: output shapes per modality, which inputs each modality reads, class selection, weights."""
 
+import functools
+
 import pytest
 import torch
 import torchvision
@@ -9,6 +11,14 @@ from training.models import build_model
 from training.models.heads import select_class
 
 B = 3
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the test machine's cores are shared
+    yield
+    torch.set_num_threads(n)
 
 
 def _inputs(R, seed=0):
@@ -51,9 +61,14 @@ def test_forward_shapes(modality, use_normals):
     assert ((out["nocs"] >= 0) & (out["nocs"] <= 1)).all() and torch.isfinite(out["rot6d"]).all()
 
 
-def _changes(modality, key):
+@functools.cache
+def _model(modality):
     cfg = resolve("tiny", {"model.modality": modality, "model.num_classes": 2})
-    model = build_model(cfg.model).eval()
+    return build_model(cfg.model).eval(), cfg
+
+
+def _changes(modality, key):
+    model, cfg = _model(modality)
     a = _inputs(cfg.model.input_size)
     b = dict(a)
     b[key] = _inputs(cfg.model.input_size, seed=1)[key]

@@ -163,3 +163,17 @@ def test_cli_pretrain_runs_resumes_and_rejects_bad_input(data, tmp_path, capsys)
     assert "nope" in capsys.readouterr().err and not (tmp_path / "x").exists()
     assert cli_main(common[:4] + [str(tmp_path / "y"), "--preset", "tiny", "--set", "model.stages=9"]) == 2
     assert "model.stages" in capsys.readouterr().err
+
+
+def test_non_finite_input_stops_before_the_update_and_names_the_sample(data, tmp_path):
+    from training.losses import NonFiniteLossError
+
+    tr = Trainer(_cfg(**{"train.max_steps": 10}), data, tmp_path / "run", progress=False)
+    batch = assemble_inputs(next(iter(tr._loader(0, 0))), "polrgb+phyn", "cpu")
+    batch["pol"][1] = float("nan")  # GroupNorm keeps samples apart: only sample 1 goes non-finite
+    before = _params(tr.model).clone()
+    with pytest.raises(NonFiniteLossError) as e:
+        tr.train_step(batch)
+    ids = (int(batch["scene_id"][1]), int(batch["im_id"][1]), int(batch["gt_id"][1]))
+    assert e.value.step == 1 and e.value.samples == [ids] and e.value.term in str(e.value)
+    assert torch.equal(_params(tr.model), before)
