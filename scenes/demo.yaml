@@ -22,7 +22,9 @@ distractors:
 
 support:
   size: [1.2, 1.2]
-  material: {preset: wood}
+  # a matte, light wood: a glossy table's strongly polarised reflection, mirrored by the can and the
+  # cutlery, pulls their AoLP away from the surface-normal prediction (measured: agreement 0.79 -> 0.88)
+  material: {preset: wood, roughness: [0.45, 0.6], color: {hsv: [[25, 0.3, 0.55], [40, 0.5, 0.8]]}}
 
 placement:
   area: [0.5, 0.5]
