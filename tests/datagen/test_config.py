@@ -223,6 +223,16 @@ def _bad_cases(tmp: Path):
         ),
         ("no objects", {**BASE, "objects": []}, "objects: need at least one object"),
         ("not a mapping", cfg_with(**{"camera": [1, 2]}), "camera: expected a mapping"),
+        (
+            "non-rigid symmetry",
+            cfg_with(**{"objects[0].symmetry": {"symmetries_discrete": [[2] + [0] * 15]}}),
+            "objects[0].symmetry.symmetries_discrete[0]: not a rigid 4x4 transform",
+        ),
+        (
+            "zero symmetry axis",
+            cfg_with(**{"objects[0].symmetry": {"symmetries_continuous": [{"axis": [0, 0, 0]}]}}),
+            "objects[0].symmetry.symmetries_continuous[0].axis: must be non-zero",
+        ),
     ]
 
 
@@ -352,3 +362,13 @@ def test_resize_scales_and_crops_consistently():
     assert np.isclose(bottom[1] - top[1], 256 / a)  # kept height in original pixels
     assert np.isclose(top[1] - (-0.5), 511.5 - bottom[1])  # centred crop
     assert np.allclose(scale_K(scale_K(K, 0.5), 2.0), K)
+
+
+def test_symmetry_override_replaces_the_builtin():
+    from datagen.sampling import prepare_objects
+
+    flip = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]  # 180 deg about z
+    cfg = load_config(cfg_with(**{"objects[0].symmetry": {"symmetries_discrete": [flip]}}))
+    models = prepare_objects(cfg)
+    assert models[1].symmetries == {"symmetries_discrete": [[float(x) for x in flip]]}  # cup: override
+    assert models[2].symmetries.get("symmetries_continuous")  # can: the built-in's own
