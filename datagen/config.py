@@ -149,7 +149,7 @@ class SymmetryConfig:
 
 @dataclass
 class ObjectConfig:
-    obj_id: int = _f("BOP object id (unique, >= 1)", kind="int", ge=1)
+    obj_id: int = _f("BOP object id (unique)", kind="int", ge=1)
     name: str | None = _f(
         "built-in object (cup, teapot, can, fork, knife, bottle), or a label for a mesh",
         None,
@@ -983,7 +983,7 @@ def schema_fields(cls: type = SceneConfig, prefix: str = "") -> list[tuple[str, 
         dflt = default if default == "required" else json.dumps(_to_plain(default))
         if md["kind"] in ("section", "sections"):
             dflt = "required" if default == "required" else ("null" if default is None else "(section)")
-        rows.append((key, md["kind"] + (" | null" if md.get("nullable") else ""), dflt, _doc_bounds(md)))
+        rows.append((key, md["kind"] + (" or null" if md.get("nullable") else ""), dflt, _doc_bounds(md)))
         if md["kind"] == "section":
             rows += schema_fields(md["item"], f"{key}.")
         elif md["kind"] == "sections":
@@ -995,6 +995,8 @@ def schema_fields(cls: type = SceneConfig, prefix: str = "") -> list[tuple[str, 
 
 def _doc_bounds(md: Mapping) -> str:
     parts = [md["doc"]]
+    if md["kind"] in ("choice", "str_list") and not callable(md.get("choices")):
+        parts.append(f"(one of: {', '.join(md['choices'])})")
     b = [
         f"{w} {md[k]}"
         for k, w in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<"))

@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from datagen.cameras import CAMERA_PRESETS, resize_intrinsics, scale_K
-from datagen.config import ConfigError, config_hash, load_config, schema_fields
+from datagen.config import ConfigError, config_hash, load_config, schema_fields, schema_markdown
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 BASE = {
@@ -91,6 +91,7 @@ def test_readme_documents_every_key():
     readme = (SCENES / "README.md").read_text()
     missing = [key for key, *_ in schema_fields() if f"`{key}`" not in readme]
     assert not missing, f"scenes/README.md lacks {missing}"
+    assert schema_markdown() in readme, "scenes/README.md's key table is stale: paste schema_markdown()"
 
 
 def _bad_cases(tmp: Path):
