@@ -59,6 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="any other config field, e.g. --set model.stages=3 --set loss.w_rot=2 (keys: config.json)",
     )
     p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = "config keys for --set (section.key: help):\n" + "\n".join(
+        f"  {sec}.{name}: {text}" for sec, cls in _SECTIONS.items() for name, text in field_help(cls).items()
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

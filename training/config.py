@@ -258,8 +258,21 @@ def resolve(preset: str, overrides: dict[str, Any] | None = None) -> PretrainCon
             or name not in {f.name for f in dataclasses.fields(sub)}
         ):
             raise ConfigError(f"{key}: unknown config key")
-        setattr(sub, name, value)
+        cur = getattr(sub, name)
+        if cur is not None and value is not None and not _same_kind(cur, value):
+            raise ConfigError(f"{key}: expected a {type(cur).__name__}, got {value!r}")
+        setattr(sub, name, tuple(value) if isinstance(cur, tuple) else value)
     return cfg.validate()
+
+
+def _same_kind(cur: Any, value: Any) -> bool:
+    if isinstance(cur, bool) or isinstance(value, bool):
+        return isinstance(cur, bool) and isinstance(value, bool)
+    if isinstance(cur, float):
+        return isinstance(value, int | float)
+    if isinstance(cur, tuple):
+        return isinstance(value, list | tuple)
+    return isinstance(value, type(cur))
 
 
 def to_dict(cfg: PretrainConfig) -> dict:

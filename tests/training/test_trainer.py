@@ -163,6 +163,10 @@ def test_cli_pretrain_runs_resumes_and_rejects_bad_input(data, tmp_path, capsys)
     assert "nope" in capsys.readouterr().err and not (tmp_path / "x").exists()
     assert cli_main(common[:4] + [str(tmp_path / "y"), "--preset", "tiny", "--set", "model.stages=9"]) == 2
     assert "model.stages" in capsys.readouterr().err
+    from polar6d.cli import build_parser
+
+    text = build_parser("pretrain")._subparsers._group_actions[0].choices["pretrain"].format_help()
+    assert "model.pnp_channels: channels of the Patch-PnP conv stack" in text and "--no-normals" in text
 
 
 def test_non_finite_input_stops_before_the_update_and_names_the_sample(data, tmp_path):
