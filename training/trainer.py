@@ -144,7 +144,7 @@ class Trainer:
             t.train_split,
             train=True,
             seed=t.seed,
-            augment=None if t.augment else _no_aug(),
+            augment=bool(t.augment),
             **ds_kw,
         )
         cfg.model.num_classes = len(self.train_set.obj_ids)
@@ -438,10 +438,3 @@ class _Window:
         )
         self.reset()
         return rec
-
-
-def _no_aug():
-    """Augmentation strengths that change nothing (DZI still applies on the training split)."""
-    from .augment import AugmentConfig
-
-    return AugmentConfig(p_colour=0.0, p_noise=0.0)
