@@ -1,12 +1,15 @@
 # Demo dataset: the paper's six objects on a wooden table under a procedural studio/sky environment.
-# 2 train scenes x 12 frames + 1 test scene x 6 frames = 30 frames at 320x256, 64 spp: a few minutes
-# on 2 cores. Every key is documented in scenes/README.md.
+# 2 train scenes x 10 frames + 1 test scene x 4 frames = 24 frames at 320x256, 64 spp. Measured on
+# the shared 2-core machine: ~19 CPU-s per frame (Stokes render), so ~4-5 minutes on 2 cores.
+# 64 spp keeps the AoLP-vs-normal check (DoLP > 0.05, within 10 deg) at 0.88-0.93 per frame; at
+# 32 spp the worst frame dropped to 0.867, and 128 spp did not raise it (interreflections, not noise).
+# Every key is documented in scenes/README.md.
 dataset:
   name: polar6d-demo
   seed: 0
   splits:
-    train: {scenes: 2, frames_per_scene: 12}
-    test: {scenes: 1, frames_per_scene: 6}
+    train: {scenes: 2, frames_per_scene: 10}
+    test: {scenes: 1, frames_per_scene: 4}
 
 objects:                          # built-ins: default material and prior_eta come from the object
   - {name: cup, obj_id: 1}
