@@ -24,6 +24,7 @@ import os
 import shutil
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -175,22 +176,50 @@ def remove_temp_files(dirs: Iterable[Path]) -> int:
 
 _JOB: _Job | None = None
 _CFG = None
+_JOB_FILE: str | None = None
 
 
-def _init_worker(job: _Job, ignore_sigint: bool = True) -> None:
-    """Per-process set-up: config, render threads; die with the parent (no orphan keeps writing)."""
-    global _JOB, _CFG
+def _init_process(render_threads: int, ignore_sigint: bool = True) -> None:
+    """Per-process set-up, before any job exists: signals, heavy imports, Dr.Jit threads.
+
+    Runs while the parent still prepares the objects, so imports overlap with that work. The
+    process dies with its parent (no orphan keeps writing after a SIGKILL).
+    """
     if ignore_sigint:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates us
         signal.signal(signal.SIGTERM, _raise_exit)  # unwinds atomic writes, removing their temporaries
         _die_with_parent()
-    from .config import load_config
-
-    _JOB = job
-    _CFG = load_config(job.resolved_config)
     import drjit as dr
 
-    dr.set_thread_count(job.render_threads)
+    from . import render, sampling, writer  # noqa: F401  (import cost paid here, not per frame)
+
+    dr.set_thread_count(render_threads)
+
+
+def _use_job(job: _Job) -> None:
+    global _JOB, _CFG
+    from .config import load_config
+
+    _JOB, _CFG = job, load_config(job.resolved_config)
+
+
+def _init_worker(job: _Job, ignore_sigint: bool = True) -> None:
+    """Process set-up and job in one go (in-process runs, Ray tasks)."""
+    _init_process(job.render_threads, ignore_sigint)
+    _use_job(job)
+
+
+def _run_task(task: tuple[str, tuple[str, int, int]]) -> dict:
+    """A pool task: (job pickle path, frame); the job is loaded once per worker process."""
+    global _JOB_FILE
+    job_file, frame = task
+    if job_file != _JOB_FILE:
+        import pickle
+
+        with open(job_file, "rb") as f:
+            _use_job(pickle.load(f))
+        _JOB_FILE = job_file
+    return _run_frame(frame)
 
 
 def _raise_exit(signum, frame):
@@ -272,26 +301,47 @@ def _run_chunk(job: _Job, frames: list[tuple[str, int, int]]) -> list[dict]:
     return [_run_frame(f) for f in frames]
 
 
-def _iter_local(job: _Job, todo: list, workers: int) -> Iterator[dict]:
-    if workers == 0:  # in-process (debugging, profiling)
-        _init_worker(job, ignore_sigint=False)
-        for f in todo:
-            yield _run_frame(f)
-        return
-    import multiprocessing as mp
+class _LocalPool:
+    """Spawned worker processes, started before the job is ready (their imports overlap the parent's
+    object preparation); the job travels as a pickle file, frames as tasks."""
 
-    ctx = mp.get_context("spawn")
-    pool = ctx.Pool(
-        workers, initializer=_init_worker, initargs=(job,), maxtasksperchild=FRAMES_PER_WORKER_PROCESS
-    )
-    try:
-        yield from pool.imap_unordered(_run_frame, todo, chunksize=1)
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
+    def __init__(self, workers: int, render_threads: int):
+        import multiprocessing as mp
+
+        self.workers = workers
+        self.pool = mp.get_context("spawn").Pool(
+            workers,
+            initializer=_init_process,
+            initargs=(render_threads,),
+            maxtasksperchild=FRAMES_PER_WORKER_PROCESS,
+        )
+
+    def run(self, job: _Job, todo: list) -> Iterator[dict]:
+        import pickle
+
+        tmp = tempfile.mkdtemp(prefix="polar6d-job-")
+        job_file = os.path.join(tmp, "job.pkl")
+        try:
+            with open(job_file, "wb") as f:
+                pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
+            yield from self.pool.imap_unordered(_run_task, [(job_file, fr) for fr in todo], chunksize=1)
+            self.pool.close()
+        except BaseException:
+            self.pool.terminate()
+            raise
+        finally:
+            self.pool.join()
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def terminate(self) -> None:
+        self.pool.terminate()
+        self.pool.join()
+
+
+def _iter_in_process(job: _Job, todo: list) -> Iterator[dict]:
+    _init_worker(job, ignore_sigint=False)
+    for f in todo:
+        yield _run_frame(f)
 
 
 def _iter_ray(job: _Job, todo: list, workers: int, address: str | None) -> Iterator[dict]:
@@ -449,49 +499,47 @@ def generate(
     from .config import ConfigError
     from .sampling import plan_frames, prepare_objects
 
-    try:
-        objects = prepare_objects(cfg)
-        plan = [(str(s), int(sc), int(im)) for s, sc, im in plan_frames(cfg)]
-    except (ConfigError, FileNotFoundError, ValueError) as e:
-        raise GenerateError(f"{config_path}: {e}") from e
+    plan = [(str(s), int(sc), int(im)) for s, sc, im in plan_frames(cfg)]
     sensor = _sensor_camera_dict(cfg)
     selected = plan if frames is None else plan[:frames]
     root = Path(out_dir)
     resuming = _check_out_dir(root, cfg_hash)
 
-    existed = root.exists()
-    fresh = not existed or not any(root.iterdir())
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        resolved = cfg.resolved()
-        layout.write_json(root / RUN_STATE, {"config_hash": cfg_hash, "config": resolved})
-        scene_dirs = sorted({layout.scene_dir(root, s, sc) for s, sc, _ in selected})
-        remove_temp_files([root / layout.MODELS_DIR, *scene_dirs])
-        objects_info = _write_models(root, cfg, objects)
-    except BaseException:
-        if fresh:  # leave nothing behind from a run that could not start
-            for p in root.iterdir() if existed else [root]:
-                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
-        raise
-
-    todo, n_resumed, n_redone = [], 0, 0
+    # frames to do: no record, or a record whose files are missing / differ (read-only so far)
+    todo, stale, n_resumed = [], [], 0
     for split, scene_id, im_id in selected:
         rec = load_record(root, split, scene_id, im_id) if resuming else None
         if rec is not None and not verify_record(root, rec):
             n_resumed += 1
             continue
         if rec is not None:
-            n_redone += 1
-            os.unlink(_record_file(root, split, scene_id, im_id))
+            stale.append(_record_file(root, split, scene_id, im_id))
         todo.append((split, scene_id, im_id))
+    n_workers, n_threads = _parallelism(len(todo), workers, render_threads)
 
-    n_workers, n_threads = default_parallelism(len(todo))
-    if workers is not None:
-        n_workers = workers
-        if render_threads is None:
-            n_threads = max(1, len(os.sched_getaffinity(0)) // max(1, workers))
-    if render_threads is not None:
-        n_threads = render_threads
+    pool = _LocalPool(n_workers, n_threads) if todo and executor == "local" and n_workers > 0 else None
+    existed = root.exists()
+    fresh = not existed or not any(root.iterdir())
+    scene_dirs = sorted({layout.scene_dir(root, s, sc) for s, sc, _ in selected})
+    try:
+        try:
+            objects = prepare_objects(cfg)  # validates meshes: still nothing written
+        except (ConfigError, FileNotFoundError, ValueError) as e:
+            raise GenerateError(f"{config_path}: {e}") from e
+        root.mkdir(parents=True, exist_ok=True)
+        resolved = cfg.resolved()
+        layout.write_json(root / RUN_STATE, {"config_hash": cfg_hash, "config": resolved})
+        remove_temp_files([root / layout.MODELS_DIR, *scene_dirs])
+        objects_info = _write_models(root, cfg, objects)
+        for p in stale:
+            p.unlink()
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        if fresh and root.exists():  # leave nothing behind from a run that could not start
+            for p in root.iterdir() if existed else [root]:
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+        raise
     job = _Job(str(root), resolved, objects, objects_info, sensor, n_threads, validate, min_agreement)
 
     low: list[tuple[str, int, int, float]] = []
@@ -499,11 +547,10 @@ def generate(
     bar = _progress(len(selected), n_resumed, progress)
     try:
         if todo:
-            it = (
-                _iter_local(job, todo, n_workers)
-                if executor == "local"
-                else _iter_ray(job, todo, max(1, n_workers), ray_address)
-            )
+            if executor == "ray":
+                it = _iter_ray(job, todo, max(1, n_workers), ray_address)
+            else:
+                it = pool.run(job, todo) if pool is not None else _iter_in_process(job, todo)
             for rec in it:
                 n_failed += rec["status"] != STATUS_OK
                 a = _agreement(rec)
@@ -516,6 +563,8 @@ def generate(
                 bar.update(1)
     except BaseException:
         bar.close()
+        if pool is not None:
+            pool.terminate()
         remove_temp_files([root / layout.MODELS_DIR, *scene_dirs])
         raise
     bar.close()
@@ -526,7 +575,7 @@ def generate(
             n_failed += rec is not None and rec["status"] != STATUS_OK
     _assemble(root, resolved, cfg_hash, plan, sensor)
     result = GenerateResult(
-        root, cfg_hash, len(plan), len(selected), len(todo), n_resumed, n_failed, n_redone,
+        root, cfg_hash, len(plan), len(selected), len(todo), n_resumed, n_failed, len(stale),
         time.perf_counter() - t0, low,
     )  # fmt: skip
     if low and fail_below:
@@ -535,6 +584,17 @@ def generate(
             + ", ".join(f"{s}/{sc}/{im} ({a:.3f})" for s, sc, im, a in low[:10])
         )
     return result
+
+
+def _parallelism(n_todo: int, workers: int | None, render_threads: int | None) -> tuple[int, int]:
+    """(workers, render threads): the defaults, or what was asked (threads default to cores / workers)."""
+    n_workers, n_threads = default_parallelism(n_todo)
+    if workers is not None:
+        n_workers = workers
+        n_threads = max(1, len(os.sched_getaffinity(0)) // max(1, workers))
+    if render_threads is not None:
+        n_threads = render_threads
+    return n_workers, n_threads
 
 
 def _record_file(root, split, scene_id, im_id) -> Path:
