@@ -20,7 +20,6 @@ Targets are resampled nearest (never blended); AoLP / DoLP are never resampled.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from datagen.layout import read_json
 from datagen.reader import DatasetReader
 from eval.symmetry import symmetry_transforms
 
@@ -81,12 +81,7 @@ def read_detections(path: str | Path, score_min: float = 0.0) -> dict[tuple[int,
     Returns: {(scene_id, im_id): [dict(obj_id, bbox, score)]} with score >= score_min.
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: detections file not found")
-    try:
-        dets = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from e
+    dets = read_json(p)  # names the file when it is missing or not JSON
     if not isinstance(dets, list):
         raise ValueError(f"{p}: expected a list of BOP detections")
     out: dict[tuple[int, int], list[dict]] = {}
