@@ -191,9 +191,15 @@ def _init_process(render_threads: int, ignore_sigint: bool = True) -> None:
         _die_with_parent()
     import drjit as dr
 
+    from polarimetry.spectral import srgb_to_camera_matrix
+
     from . import render, sampling, writer  # noqa: F401  (import cost paid here, not per frame)
+    from .mitsuba_scene import require_variant
+    from .spec import RenderSpec
 
     dr.set_thread_count(render_threads)
+    require_variant(RenderSpec().variant)
+    srgb_to_camera_matrix()  # the renderer's colour fit (imports colour-science): cached per process
 
 
 def _use_job(job: _Job) -> None:
@@ -211,7 +217,7 @@ def _init_worker(job: _Job, ignore_sigint: bool = True) -> None:
 
 def _run_task(task: tuple[str, tuple[str, int, int]]) -> dict:
     """A pool task: (job pickle path, frame); the job is loaded once per worker process."""
-    global _JOB_FILE
+    global _JOB_FILE, _BUSY
     job_file, frame = task
     if job_file != _JOB_FILE:
         import pickle
@@ -219,10 +225,19 @@ def _run_task(task: tuple[str, tuple[str, int, int]]) -> dict:
         with open(job_file, "rb") as f:
             _use_job(pickle.load(f))
         _JOB_FILE = job_file
-    return _run_frame(frame)
+    _BUSY = True
+    try:
+        return _run_frame(frame)
+    finally:
+        _BUSY = False
+
+
+_BUSY = False  # a worker is inside a frame (its atomic writes must unwind on SIGTERM)
 
 
 def _raise_exit(signum, frame):
+    if not _BUSY:
+        os._exit(128 + signum)  # idle: nothing to clean up, skip Mitsuba's slow interpreter teardown
     raise SystemExit(128 + signum)
 
 
@@ -325,7 +340,7 @@ class _LocalPool:
             with open(job_file, "wb") as f:
                 pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
             yield from self.pool.imap_unordered(_run_task, [(job_file, fr) for fr in todo], chunksize=1)
-            self.pool.close()
+            self.pool.terminate()  # every record is in: skip the workers' slow Mitsuba teardown
         except BaseException:
             self.pool.terminate()
             raise
