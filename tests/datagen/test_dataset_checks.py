@@ -199,17 +199,26 @@ def test_models_in_mm_match_models_info(dataset):
 
 @pytest.mark.slow
 def test_aolp_agrees_with_normals_on_opaque_objects(tmp_path):
-    """The >= 85 % rule from the stored files: AoLP vs the GT normals' predicted AoLP (ray frames)."""
+    """The >= 85 % rule from the stored files: AoLP vs the GT normals' predicted AoLP (ray frames).
+
+    Glazed ceramics (pplastic): AoLP must match the diffuse or the specular prediction, within 10 deg
+    (20 deg where DoLP < 0.15), on visible pixels with DoLP > 0.05. The same numbers, computed by the
+    generator's own check (datagen.render.validate_render) from the in-memory render, are in
+    dataset.json: both must agree.
+    """
     from datagen.runner import generate
 
     cfg = tiny_config(
         tmp_path,
-        dataset={"name": "aolp", "seed": 3, "splits": {"train": {"scenes": 1, "frames_per_scene": 2}}},
+        objects=[{"obj_id": 1, "name": "cup"}, {"obj_id": 2, "name": "teapot"}],
+        dataset={"name": "aolp", "seed": 3, "splits": {"train": {"scenes": 2, "frames_per_scene": 2}}},
+        camera={"resize": [64, 56], "distance": [0.3, 0.4]},
         render={"spp": 32, "max_depth": 8},
     )
     root = tmp_path / "ds"
-    generate(cfg, root, validate="off", progress=False)
+    generate(cfg, root, validate="all", progress=False)
     objects = layout.read_json(root / "models/objects.json")
+    man = {(f["scene_id"], f["im_id"]): f for f in layout.read_json(root / "dataset.json")["frames"]}
     agree = checked = 0
     for split, scene, im in _frames(root):
         d = root / split / f"{scene:06d}"
@@ -219,16 +228,18 @@ def test_aolp_agrees_with_normals_on_opaque_objects(tmp_path):
         rho, phi = dolp(S, 0), aolp(S, 0)
         for g, gt in enumerate(layout.read_json(d / "scene_gt.json")[str(im)]):
             obj = objects[str(gt["obj_id"])]
-            kind = obj["material"]["type"]
-            assert kind in ("conductor", "pplastic")
+            assert obj["material"]["type"] == "pplastic" and not obj["transparent"]
             mv = read_png(d / f"mask_visib/{im:06d}_{g:06d}.png") == 255
-            inv = inverse_model(n, obj["prior_eta"], K)
-            m = mv & (rho > 0.05)
+            inv, valid = inverse_model(n, obj["prior_eta"], K, return_valid=True)
+            m = mv & valid & (rho > 0.05)
             err_s = np.abs(((phi - inv.aolp_s) + math.pi / 2) % math.pi - math.pi / 2)
             err_d = np.abs(((phi - inv.aolp_d) + math.pi / 2) % math.pi - math.pi / 2)
-            err = err_s if kind == "conductor" else np.minimum(err_s, err_d)
-            tol = np.radians(np.where(rho < 0.15, 20.0, 10.0))
-            agree += int(((err <= tol) & m).sum())
+            ok = (np.minimum(err_s, err_d) <= np.radians(np.where(rho < 0.15, 20.0, 10.0))) & m
+            agree += int(ok.sum())
             checked += int(m.sum())
-    assert checked > 100
+            theirs = man[(scene, im)]["validation"]["per_instance"].get(str(g))
+            if m.any():
+                assert theirs["checked_px"] == m.sum()
+                assert theirs["agree_fraction"] == pytest.approx(ok.sum() / m.sum(), abs=1e-9)
+    assert checked > 500
     assert agree / checked >= 0.85, f"AoLP agreement {agree / checked:.3f} on {checked} px"
