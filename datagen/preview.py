@@ -1,7 +1,8 @@
 """``polar6d preview DIR``: one contact sheet per frame to eyeball a dataset.
 
-Tiles: S0 (tone-mapped), DoLP, AoLP hue (brightness = DoLP), S1/S0 and S2/S0 (diverging), GT
-normals, NOCS, visible instance masks, and the three physical normal priors n_d, n_s1, n_s2 of
+Tiles: S0 (tone-mapped), DoLP, AoLP hue (brightness = DoLP), S1/S0 and S2/S0 (diverging), visible
+instance masks, GT normals, NOCS (when the dataset has ground truth), and the three physical
+normal priors n_d, n_s1, n_s2 of
 ``polarimetry.normal_priors`` with each pixel's eta taken from its visible object's ``prior_eta``
 (objects.json; background 1.5). Polarisation is taken from the RGB-summed Stokes vector (a sum of
 incoherent light is a valid Stokes vector), which is what the priors see at their best SNR.
@@ -14,6 +15,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from . import layout
 
 BACKGROUND_ETA = 1.5
 PREVIEW_DIR = "preview"
@@ -57,24 +60,32 @@ def frame_sheet(reader, split: str, scene_id: int, im_id: int) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         s0 = np.where(S_sum[0] > 0, S_sum[0], np.nan)
         s1, s2 = S_sum[1] / s0, S_sum[2] / s0
-    labels = np.zeros((H, W), dtype=np.int64)
-    gts = reader.gt(split, scene_id, im_id)
-    for g in gts:
-        labels[reader.mask_visib(split, scene_id, im_id, g["gt_id"])] = g["gt_id"] + 1
-    eta = eta_map(reader, split, scene_id, im_id, H, W)
+    has_gt = (layout.scene_dir(reader.root, split, scene_id) / "scene_gt.json").is_file()  # captures: no GT
+    if has_gt:
+        labels = np.zeros((H, W), dtype=np.int64)
+        for g in reader.gt(split, scene_id, im_id):
+            labels[reader.mask_visib(split, scene_id, im_id, g["gt_id"])] = g["gt_id"] + 1
+        eta = eta_map(reader, split, scene_id, im_id, H, W)
+    else:
+        eta = np.full((H, W), BACKGROUND_ETA)
     n_d, n_s1, n_s2, valid = normal_priors(S_sum, eta, cam["K"], return_valid=True)
     priors = [np.where(valid[..., None], n, 0.0) for n in (n_d, n_s1, n_s2)]
-    nocs = reader.nocs(split, scene_id, im_id)
     tiles = [
         ("S0", tonemap_srgb8(S[0])),
         ("DoLP (0-0.5)", dolp_to_rgb(rho, vmax=0.5)),
         ("AoLP (DoLP-weighted)", aolp_to_rgb(phi, rho, dolp_max=0.5)),
-        ("visible masks", mask_to_rgb(labels)),
         ("S1/S0", signed_to_rgb(s1, vmax=1.0)),
         ("S2/S0", signed_to_rgb(s2, vmax=1.0)),
-        ("GT normals", normals_to_rgb(reader.normals(split, scene_id, im_id))),
-        ("NOCS", np.floor(np.clip(nocs, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)),
-        ("prior n_d", normals_to_rgb(priors[0])),
+    ]
+    if has_gt:
+        nocs = reader.nocs(split, scene_id, im_id)
+        tiles += [
+            ("visible masks", mask_to_rgb(labels)),
+            ("GT normals", normals_to_rgb(reader.normals(split, scene_id, im_id))),
+            ("NOCS", np.floor(np.clip(nocs, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)),
+        ]
+    tiles += [
+        ("prior n_d" + ("" if has_gt else " (eta 1.5)"), normals_to_rgb(priors[0])),
         ("prior n_s1", normals_to_rgb(priors[1])),
         ("prior n_s2", normals_to_rgb(priors[2])),
     ]

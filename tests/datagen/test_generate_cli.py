@@ -133,3 +133,23 @@ def test_preview(reference, tmp_path):
     assert img.ndim == 3 and img.shape[0] > 3 * 40 and img.shape[1] > 4 * 48  # 11 tiles on a 4-column grid
     r = run_cli("preview", str(tmp_path / "none"))
     assert r.returncode == 2 and "none" in r.stderr
+
+
+def test_preview_without_ground_truth(reference, tmp_path):
+    """An ingested capture has pol/ and scene_camera.json only: the sheet shows polarisation and priors."""
+    import shutil
+
+    from datagen.preview import write_previews
+
+    _, root = reference
+    cap = tmp_path / "cap"
+    shutil.copytree(root, cap)
+    for name in ("scene_gt.json", "scene_gt_info.json"):
+        for p in cap.glob(f"train/*/{name}"):
+            p.unlink()
+    for kind in ("mask", "mask_visib", "normal", "nocs", "depth"):
+        for p in cap.glob(f"train/*/{kind}"):
+            shutil.rmtree(p)
+    full = read_png(write_previews(root, out=tmp_path / "a", max_frames=1, progress=False)[0])
+    bare = read_png(write_previews(cap, out=tmp_path / "b", max_frames=1, progress=False)[0])
+    assert bare.shape[1] == full.shape[1] and bare.shape[0] < full.shape[0]  # 8 tiles instead of 11
