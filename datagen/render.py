@@ -70,7 +70,8 @@ def _load(spec: FrameSpec):
     import mitsuba as mi
 
     require_variant(spec.render.variant)
-    return mi.load_dict(scene_dict(spec))
+    # optimize=False: the default merges identical objects, which would fuse instances sharing a BSDF
+    return mi.load_dict(scene_dict(spec), optimize=False)
 
 
 def _render_film(scene, spec: FrameSpec):

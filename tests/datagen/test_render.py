@@ -290,3 +290,24 @@ def test_bad_inputs_raise_naming_the_field(tmp_path):
         render_frame(replace(spec, lighting=two_env))
     with pytest.raises(ValueError, match=r"threads"):
         render_frame(spec, threads=0)
+
+
+def test_instances_with_identical_bsdfs_stay_separate(tmp_path):
+    """Mitsuba's load_dict(optimize=True) merges identical objects; instances must survive it."""
+    models = tmp_path / "models"
+    models.mkdir()
+    sph = sphere_ply(models, radius_mm=20.0, name="obj_000001.ply")
+    _write_models_info(models, {1: trimesh.load(sph, process=False)})
+    inst = [
+        InstanceSpec(obj_id=1, mesh_path=str(sph), T_world_obj=pose(None, [x, 0.0, 0.03]), bsdf=dict(GREY))
+        for x in (-0.04, 0.04)
+    ]
+    spec = frame_spec(
+        inst, look_at_cv([0.0, -0.3, 0.1], [0.0, 0.0, 0.03]), intrinsics(48, 32, 50.0), 48, 32, spp=2
+    )
+    r = render_frame(spec)
+    assert r.amodal_masks.shape[0] == 2
+    left, right = (r.visib_index == 0), (r.visib_index == 1)
+    assert left.sum() > 20 and right.sum() > 20
+    # instance 0 sits at -x: in the image it is the left one
+    assert np.mean(np.nonzero(left)[1]) < np.mean(np.nonzero(right)[1])
