@@ -32,8 +32,11 @@ def main() -> int:
         img = mi.TensorXf(mi.render(scene, spp=4)).numpy()
     except Exception as e:  # noqa: BLE001 - any backend failure gets the same advice
         print(f"check: Mitsuba's LLVM backend failed: {e}", file=sys.stderr)
-        print("       It needs libLLVM >= 19: run scripts/setup_system.sh (apt-get install libllvm19),", file=sys.stderr)
-        print("       or set DRJIT_LIBLLVM_PATH=/path/to/libLLVM-19.so", file=sys.stderr)
+        advice = (
+            "       It needs libLLVM >= 19: run scripts/setup_system.sh (apt-get install libllvm19),\n"
+            "       or set DRJIT_LIBLLVM_PATH=/path/to/libLLVM-19.so"
+        )
+        print(advice, file=sys.stderr)
         return 1
     import numpy as np
 
