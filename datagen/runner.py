@@ -340,7 +340,9 @@ class _LocalPool:
             with open(job_file, "wb") as f:
                 pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
             yield from self.pool.imap_unordered(_run_task, [(job_file, fr) for fr in todo], chunksize=1)
-            self.pool.terminate()  # every record is in: skip the workers' slow Mitsuba teardown
+            # every record is in: a normal close. terminate() here could hang for good in
+            # Pool._help_stuff_finish (seen after 216 frames with recycled workers).
+            self.pool.close()
         except BaseException:
             self.pool.terminate()
             raise

@@ -433,4 +433,16 @@ def build_loader(
         drop_last=drop_last,
         pin_memory=pin_memory,
         worker_init_fn=_worker_init if num_workers > 0 else None,
+        multiprocessing_context=_worker_context() if num_workers > 0 else None,
     )
+
+
+def _worker_context():
+    """Loader workers fork from a clean forkserver, never from this process: a plain fork copies
+    whatever thread pools are running here (Dr.Jit/LLVM, OpenCV) and can deadlock the children
+    (seen in the full test suite). The server preloads torch and this module, so forks stay cheap."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["torch", __name__])
+    return ctx
