@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 
 import numpy as np
 import pytest
@@ -337,7 +338,13 @@ def test_training_curves_and_no_pyplot(tmp_path):
     log.write_text("\n".join(lines) + "\n\n")
     out = plot_training_curves(log, tmp_path / "curves.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "matplotlib.pyplot" not in sys.modules
+    # in a fresh interpreter (other tests' imports may have loaded pyplot into this one)
+    code = (
+        "import sys; from eval.plots import plot_training_curves; "
+        f"plot_training_curves({str(log)!r}, {str(tmp_path / 'curves2.png')!r}); "
+        "assert 'matplotlib.pyplot' not in sys.modules, 'pyplot imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
     log.write_text(lines[0] + "\n{not json\n")
     with pytest.raises(ValueError, match=r"metrics\.jsonl:2: not valid JSON"):
         plot_training_curves(log, tmp_path / "bad.png")
