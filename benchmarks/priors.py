@@ -45,15 +45,21 @@ def synth_frame(dtype=np.float32):
     return I.astype(dtype), dict(theta=theta, rho=rho, phi=phi, diffuse=diffuse)
 
 
+def grey(S):
+    """Colour mean of a channels-last Stokes image (both methods use this; numpy's mean over a
+    length-3 last axis is several times slower than the explicit sum)."""
+    return (S[..., 0] + S[..., 1] + S[..., 2]) / 3.0
+
+
 def ours(I):
     S = pol.stokes_from_intensities(I, ANGLES)  # (3, H, W, 3)
     rho, phi = pol.dolp(S), pol.aolp(S)
-    priors = pol.normal_priors(S.mean(-1), ETA)  # grey Stokes -> (n_d, n_s1, n_s2)
+    priors = pol.normal_priors(grey(S), ETA)  # grey Stokes -> (n_d, n_s1, n_s2)
     return S, rho, phi, priors
 
 
 def ours_zeniths(I):
-    S = pol.stokes_from_intensities(I, ANGLES).mean(-1)
+    S = grey(pol.stokes_from_intensities(I, ANGLES))
     r = pol.dolp(S)
     return pol.zenith_diffuse(r, ETA), *pol.zenith_specular(r, ETA)
 
@@ -92,7 +98,7 @@ class PPPNetReference:
 
     def __call__(self, I):
         x, rho, aop = self.stokes(I)
-        xg = x.mean(-1)
+        xg = grey(x)
         rg = np.sqrt(xg[1] ** 2 + xg[2] ** 2) / xg[0]
         ag = 0.5 * np.arctan2(xg[2], xg[1])
         td, t1, t2 = self.zeniths(rg)
@@ -186,7 +192,7 @@ def main(argv=None):
     for name, I in [("ours float64", I64_exact), ("ours float32", I32)]:
         report(name, *ours_zeniths(I), pol.aolp(pol.stokes_from_intensities(I, ANGLES))[..., 0])
     x, rho, aop = ref.stokes(I64_exact)
-    xg = x.mean(-1)
+    xg = grey(x)
     report("(a) PPP-Net", *ref.zeniths(np.sqrt(xg[1] ** 2 + xg[2] ** 2) / xg[0]), aop[..., 0])
     if have_pa:
         S, _, a = polanalyser_run(I64_exact)

@@ -63,14 +63,22 @@ def from_torch(t: Any, as_numpy: bool) -> Any:
     return t
 
 
+def _needs_grad(*xs: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(x.requires_grad for x in xs)
+
+
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     """sqrt with a zero (not infinite) gradient at 0 and 0 for negative inputs."""
+    if not _needs_grad(x):  # same values, two passes instead of four
+        return torch.sqrt(torch.clamp_min(x, 0.0))
     pos = x > 0
     return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
 
 
 def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined."""
+    if not _needs_grad(x, y):  # torch.atan2(0, 0) is already 0
+        return torch.atan2(y, x)
     nz = (x * x + y * y) > 0
     one = torch.ones_like(x)
     return torch.where(

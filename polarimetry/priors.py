@@ -85,10 +85,10 @@ def normal_priors(
 
 def _compose(sin_t, cos_t, cos_a, sin_a, fr: RayFrames) -> torch.Tensor:
     """n = cos(a) sin(t) x_r + sin(a) sin(t) y_r - cos(t) d from sines and cosines. (...) -> (..., 3)."""
-    coeffs = torch.stack([cos_a * sin_t, sin_a * sin_t, -cos_t], dim=-1)
-    if fr.d.ndim == 1:  # one frame for all pixels (orthographic): a single small matmul
-        return coeffs @ torch.stack([fr.x, fr.y, fr.d])
-    return coeffs[..., 0:1] * fr.x + coeffs[..., 1:2] * fr.y + coeffs[..., 2:3] * fr.d
+    a, b = cos_a * sin_t, sin_a * sin_t
+    if fr.d.ndim == 1:  # orthographic: x_r, y_r, d are the camera axes, n = (a, b, -cos)
+        return torch.stack([a, b, -cos_t], dim=-1)
+    return a[..., None] * fr.x + b[..., None] * fr.y - cos_t[..., None] * fr.d
 
 
 class InverseModel(NamedTuple):

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ._backend import ArrayLike, from_torch, is_torch, safe_atan2, safe_sqrt, to_torch
+from ._backend import ArrayLike, _needs_grad, from_torch, is_torch, safe_atan2, safe_sqrt, to_torch
 
 __all__ = [
     "stokes_from_intensities",
@@ -86,9 +86,13 @@ def stokes_from_intensities(
     as_np = not is_torch(I)
     (It,) = to_torch(I)
     ax = _component_axis(It, axis, A.shape[0], "I")
-    finite = torch.isfinite(It)
-    valid = (finite & (It >= 0)).all(dim=ax)
-    It = torch.where(finite, It, torch.zeros_like(It))
+    # one cheap reduction (NaN and inf propagate through a sum) decides whether the elementwise
+    # finiteness pass is needed at all; an overflowing sum only costs the exact pass
+    all_finite = bool(torch.isfinite(It.sum()))
+    finite = torch.isfinite(It) if (return_valid or not all_finite) else None
+    if not all_finite:
+        It = torch.where(finite, It, torch.zeros_like(It))
+    valid = (finite & (It >= 0)).all(dim=ax) if return_valid else None
     P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
     S = torch.tensordot(P, It.movedim(ax, 0), dims=1).movedim(0, ax).contiguous()
     return from_torch((S, valid) if return_valid else S, as_np)
@@ -130,11 +134,12 @@ def dolp(S: ArrayLike, axis: int = 0, eps: float = 1e-8, *, return_valid: bool =
     as_np = not is_torch(S)
     (St,) = to_torch(S)
     s0, s1, s2 = _split(St, axis)
-    finite = torch.isfinite(s0) & torch.isfinite(s1) & torch.isfinite(s2)
-    ok = finite & (s0 > eps)
-    zero = torch.zeros_like(s0)
-    r = safe_sqrt(torch.where(ok, s1 * s1 + s2 * s2, zero))
-    rho = torch.where(ok, r / torch.where(ok, s0, torch.ones_like(s0)), zero)
+    r2 = s1 * s1 + s2 * s2
+    ok = (s0 > eps) & torch.isfinite(r2) & (s0 < math.inf)
+    if _needs_grad(St):  # keep NaN out of the backward pass too
+        s0 = torch.where(ok, s0, torch.ones_like(s0))
+        r2 = torch.where(ok, r2, torch.zeros_like(r2))
+    rho = torch.where(ok, safe_sqrt(r2) / s0, torch.zeros_like(r2))
     if return_valid:
         return from_torch((rho, ok & (rho <= 1.0)), as_np)
     return from_torch(rho, as_np)
@@ -152,13 +157,16 @@ def aolp(S: ArrayLike, axis: int = 0, *, return_valid: bool = False):
     as_np = not is_torch(S)
     (St,) = to_torch(S)
     _, s1, s2 = _split(St, axis)
-    finite = torch.isfinite(s1) & torch.isfinite(s2)
-    zero = torch.zeros_like(s1)
-    s1f, s2f = torch.where(finite, s1, zero), torch.where(finite, s2, zero)
-    phi = torch.remainder(0.5 * safe_atan2(s2f, s1f), math.pi)
-    phi = torch.where(phi >= math.pi, phi - math.pi, phi)  # remainder can round up to pi in float32
+    if _needs_grad(St):
+        finite = torch.isfinite(s1) & torch.isfinite(s2)
+        s1, s2 = torch.where(finite, s1, 0 * s1), torch.where(finite, s2, 0 * s2)
+    half = 0.5 * safe_atan2(s2, s1)  # (-pi/2, pi/2]
+    phi = torch.where(half < 0, half + math.pi, half)  # [0, pi)
+    finite = torch.isfinite(phi)  # atan2 propagates NaN; +-inf give finite angles
+    phi = torch.where(finite, phi, torch.zeros_like(phi))
     if return_valid:
-        return from_torch((phi, finite & ((s1f * s1f + s2f * s2f) > 0)), as_np)
+        ok = finite & torch.isfinite(s1) & torch.isfinite(s2) & ((s1 * s1 + s2 * s2) > 0)
+        return from_torch((phi, ok), as_np)
     return from_torch(phi, as_np)
 
 
