@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -11,6 +14,39 @@ from datagen.assets.geometry import welded
 from datagen.assets.model import ObjectModel
 
 _POSE_CACHE: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def cache_dir() -> Path:
+    """On-disk cache of stable poses: ``$POLAR6D_CACHE_DIR`` or ``~/.cache/polar6d``.
+
+    trimesh's topple analysis takes 1-5 s per object (most of ``polar6d generate``'s start-up);
+    its result depends only on the mesh, ``min_probability`` and the trimesh version (all in the key).
+    """
+    return Path(os.environ.get("POLAR6D_CACHE_DIR") or Path.home() / ".cache" / "polar6d") / "stable_poses"
+
+
+def _disk_load(key: str) -> tuple[np.ndarray, np.ndarray] | None:
+    path = cache_dir() / f"{hashlib.sha256(key.encode()).hexdigest()}.npz"
+    try:
+        with np.load(path) as z:
+            T, p = np.asarray(z["T"], np.float64), np.asarray(z["p"], np.float64)
+        if T.ndim == 3 and T.shape[1:] == (4, 4) and p.shape == (len(T),) and np.isfinite(T).all():
+            return T, p
+    except Exception:  # noqa: BLE001 - a missing or damaged cache entry is simply recomputed
+        pass
+    return None
+
+
+def _disk_store(key: str, T: np.ndarray, p: np.ndarray) -> None:
+    folder = cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".poses.", suffix=".npz", dir=folder)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, T=T, p=p)
+        os.replace(tmp, folder / f"{hashlib.sha256(key.encode()).hexdigest()}.npz")
+    except OSError:  # a read-only home is fine: the cache is an optimisation
+        pass
 
 
 def _mesh_key(mesh: trimesh.Trimesh) -> str:
@@ -27,10 +63,15 @@ def stable_poses(mesh_mm: trimesh.Trimesh, min_probability: float = 0.0) -> tupl
     the welded solid (no centre-of-mass noise, so it is deterministic), keeps poses with
     probability > ``min_probability``, renormalises, and sorts by probability (then by the
     matrix, for ties). Each transform T_table_obj rotates the object and lifts it so its lowest
-    vertex touches z = 0 (translation in mm, x = y = 0). Cached per mesh content in memory.
+    vertex touches z = 0 (translation in mm, x = y = 0). Cached per mesh content in memory and on
+    disk (``cache_dir()``).
     Shape: -> transforms (P, 4, 4) float64, probabilities (P,) summing to 1.
     """
-    key = f"{_mesh_key(mesh_mm)}:{min_probability!r}"
+    key = f"{_mesh_key(mesh_mm)}:{min_probability!r}:trimesh-{trimesh.__version__}"
+    if key not in _POSE_CACHE and (cached := _disk_load(key)) is not None:
+        cached[0].flags.writeable = False
+        cached[1].flags.writeable = False
+        _POSE_CACHE[key] = cached
     if key not in _POSE_CACHE:
         solid = welded(mesh_mm)
         com = solid.center_mass if solid.is_volume else solid.convex_hull.center_mass
@@ -46,6 +87,7 @@ def stable_poses(mesh_mm: trimesh.Trimesh, min_probability: float = 0.0) -> tupl
             T[k, 2, 3] = -float((v @ T[k, :3, :3].T)[:, 2].min())
         order = np.lexsort(tuple(np.round(T.reshape(len(T), -1), 9).T[::-1]) + (-np.round(p, 12),))
         T, p = T[order], p[order]
+        _disk_store(key, T, p)
         T.flags.writeable = False
         p.flags.writeable = False
         _POSE_CACHE[key] = (T, p)

@@ -481,3 +481,21 @@ def test_bottle_is_a_thick_walled_vessel_and_cup_is_hollow(models):
         True,
         True,
     ]
+
+
+def test_stable_poses_disk_cache_is_exact_and_survives_damage(tmp_path, monkeypatch):
+    from datagen.assets import poses
+
+    monkeypatch.setenv("POLAR6D_CACHE_DIR", str(tmp_path))
+    box = trimesh.creation.box(extents=(30.0, 20.0, 10.0))
+    poses._POSE_CACHE.clear()
+    T0, p0 = stable_poses(box)
+    files = list((tmp_path / "stable_poses").glob("*.npz"))
+    assert len(files) == 1
+    poses._POSE_CACHE.clear()  # a new process: the disk entry is used, bit for bit
+    T1, p1 = stable_poses(box)
+    assert np.array_equal(T0, T1) and np.array_equal(p0, p1)
+    files[0].write_bytes(b"not an npz")  # damaged entry: recomputed, same result
+    poses._POSE_CACHE.clear()
+    T2, p2 = stable_poses(box)
+    assert np.array_equal(T0, T2) and np.array_equal(p0, p2)
