@@ -343,15 +343,25 @@ class _LocalPool:
             # every record is in: a normal close. terminate() here could hang for good in
             # Pool._help_stuff_finish (seen after 216 frames with recycled workers).
             self.pool.close()
+            self.pool.join()
         except BaseException:
-            self.pool.terminate()
+            self.terminate()
             raise
         finally:
-            self.pool.join()
             shutil.rmtree(tmp, ignore_errors=True)
 
-    def terminate(self) -> None:
-        self.pool.terminate()
+    def terminate(self, timeout_s: float = 10.0) -> None:
+        """Pool.terminate, bounded: it can block for good on the task queue's lock when a worker died
+        holding it (seen after Ctrl-C), so after ``timeout_s`` the workers are killed and we move on."""
+        import threading
+
+        t = threading.Thread(target=self.pool.terminate, daemon=True)
+        t.start()
+        t.join(timeout_s)
+        if t.is_alive():
+            for p in list(getattr(self.pool, "_pool", [])):
+                p.kill()
+            return
         self.pool.join()
 
 
