@@ -18,6 +18,7 @@ from typing import Any
 
 MODALITIES = ("rgb", "polrgb", "polrgb+phyn")
 BACKBONES = ("resnet18", "resnet34")
+MASK_LOSSES = ("bce", "l1")
 
 
 class ConfigError(ValueError):
@@ -65,7 +66,9 @@ class LossConfig:
     w_z: float = 1.0
     """weight of L_z (SITE z-ratio)."""
     w_mask: float = 1.0
-    """weight of L_mask (L1 on the visible mask)."""
+    """weight of L_mask (on the visible mask; its form is mask_loss)."""
+    mask_loss: str = "bce"
+    """L_mask form: bce (binary cross-entropy on the logits) | l1 (PPP-Net's L1 on sigmoid probabilities)."""
     w_xyz: float = 1.0
     """weight of L_xyz (masked L1 on NOCS)."""
     w_normal: float = 1.0
@@ -167,7 +170,13 @@ class PretrainConfig:
         _check(t.workers >= 0, "train.workers", "must be >= 0")
         _check(t.device in ("cpu", "cuda", "auto"), "train.device", "must be cpu, cuda or auto")
         for k, v in dataclasses.asdict(self.loss).items():
-            _check(v >= 0, f"loss.{k}", "must be >= 0")
+            if k.startswith("w_"):
+                _check(v >= 0, f"loss.{k}", "must be >= 0")
+        _check(
+            self.loss.mask_loss in MASK_LOSSES,
+            "loss.mask_loss",
+            f"must be one of {MASK_LOSSES}, got {self.loss.mask_loss!r}",
+        )
         return self
 
 
@@ -202,8 +211,10 @@ def _cpu_small() -> PretrainConfig:
             pnp_channels=64,
             pnp_fc=(256, 128),
         ),
-        optim=OptimConfig(lr=2e-4, schedule="cosine", warmup_steps=50),
-        # 1500 steps x 8 crops: ~35-45 min at the ~5-6 samples/s measured on 1 busy CPU core
+        # a small net trained from scratch for few steps: 1e-3 (PPP-Net's 2e-4 left L_R and L_xyz flat
+        # over 1500 steps; 16 crops overfit in 200 steps at 1e-3)
+        optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=50),
+        # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core
         train=TrainConfig(batch_size=8, epochs=20, max_steps=1500, workers=1, log_every=10, ckpt_every=200),
     )
 

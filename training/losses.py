@@ -65,9 +65,20 @@ def z_loss(site_pred: torch.Tensor, site_gt: torch.Tensor) -> torch.Tensor:
     return (site_pred[:, 2] - site_gt[:, 2]).abs()
 
 
-def mask_loss(mask_pred: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
-    """Mean L1 over pixels. Shape: (B, 1, O, O), (B, 1, O, O) -> (B,)."""
-    return (mask_pred - mask_gt).abs().flatten(1).mean(1)
+def mask_loss(mask_logit: torch.Tensor, mask_gt: torch.Tensor, kind: str = "bce") -> torch.Tensor:
+    """Mean over pixels of BCE on the logits (``bce``) or of |sigmoid(logit) - M| (``l1``, PPP-Net).
+
+    L1 on probabilities has gradient p (1 - p): it vanishes once the head saturates, and its
+    pixel-wise optimum for an undecided head is the median label (0 for objects under half the
+    ROI), so a head that starts out unsure settles on "all background". BCE keeps the gradient
+    p - M. Shape: (B, 1, O, O), (B, 1, O, O) -> (B,).
+    """
+    if kind == "l1":
+        return (torch.sigmoid(mask_logit) - mask_gt).abs().flatten(1).mean(1)
+    if kind == "bce":
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(mask_logit, mask_gt, reduction="none")
+        return bce.flatten(1).mean(1)
+    raise ValueError(f"mask_loss: kind must be 'bce' or 'l1', got {kind!r}")
 
 
 def xyz_loss(nocs_pred: torch.Tensor, nocs_gt: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
@@ -88,7 +99,7 @@ def normal_loss(n_pred: torch.Tensor, n_gt: torch.Tensor, mask_gt: torch.Tensor)
 
 
 def teacher_losses(
-    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], use_normals: bool
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], use_normals: bool, mask_kind: str = "bce"
 ) -> dict[str, torch.Tensor]:
     """All per-sample loss terms of the teacher (unweighted). Rotations compared allocentrically.
 
@@ -110,7 +121,7 @@ def teacher_losses(
         ),
         "center": center_loss(site_pred, site_gt),
         "z": z_loss(site_pred, site_gt),
-        "mask": mask_loss(out["mask"].to(f32), mask_gt),
+        "mask": mask_loss(out["mask_logit"].to(f32), mask_gt, mask_kind),
         "xyz": xyz_loss(out["nocs"].to(f32), batch["nocs"].to(f32), mask_gt),
     }
     if use_normals:

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -246,7 +247,7 @@ class Trainer:
         self.net.train()
         with self._autocast():
             out = self.net(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-        terms = teacher_losses(out, batch, m.use_normals)
+        terms = teacher_losses(out, batch, m.use_normals, self.cfg.loss.mask_loss)
         check_finite(terms, self.step + 1, batch)  # 1-based, as in metrics.jsonl
         loss, means = total_loss(terms, self.cfg.loss)
         self.opt.zero_grad(set_to_none=True)
@@ -327,7 +328,20 @@ class Trainer:
             self._validate_and_keep_best(last)
         if self.writer is not None:
             self.writer.close()
+        if self.dist.main:
+            self._plot_curves()
         return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last}
+
+    def _plot_curves(self) -> None:
+        """RUN/plots/training_curves.png from metrics.jsonl (a plotting failure only warns)."""
+        from eval.plots import plot_training_curves
+
+        try:
+            plots = self.run_dir / "plots"
+            plots.mkdir(exist_ok=True)
+            plot_training_curves(self.run_dir / "metrics.jsonl", plots / "training_curves.png")
+        except (OSError, ValueError) as e:
+            warnings.warn(f"training curves not plotted: {e}", stacklevel=2)
 
     def _stopped(self) -> bool:
         return self.stop_after is not None and self.step >= self.stop_after

@@ -79,9 +79,15 @@ def test_site_and_mask_terms_hand_values():
     g = torch.tensor([[0.0, 0.0, 0.5]])
     torch.testing.assert_close(center_loss(p, g), torch.tensor([0.3]))
     torch.testing.assert_close(z_loss(p, g), torch.tensor([0.5]))
-    mp = torch.tensor([[[[0.2, 0.8], [1.0, 0.0]]]])
+    p_fg = torch.tensor([[[[0.2, 0.8], [0.9, 0.1]]]])
+    logit = torch.log(p_fg / (1 - p_fg))
     mg = torch.tensor([[[[0.0, 1.0], [1.0, 1.0]]]])
-    torch.testing.assert_close(mask_loss(mp, mg), torch.tensor([(0.2 + 0.2 + 0 + 1.0) / 4]))
+    l1 = (0.2 + 0.2 + 0.1 + 0.9) / 4
+    torch.testing.assert_close(mask_loss(logit, mg, "l1"), torch.tensor([l1]))
+    bce = -(math.log(0.8) + math.log(0.8) + math.log(0.9) + math.log(0.1)) / 4
+    torch.testing.assert_close(mask_loss(logit, mg, "bce"), torch.tensor([bce]))
+    with pytest.raises(ValueError, match="mask_loss"):
+        mask_loss(logit, mg, "dice")
 
 
 def test_xyz_and_normal_terms_hand_values():
@@ -125,7 +131,7 @@ def _perfect(batch):
     return {
         "rot6d": batch["rot6d_allo"].clone(),
         "site": batch["site"].clone(),
-        "mask": batch["mask_visib"].clone(),
+        "mask_logit": 40.0 * (2.0 * batch["mask_visib"] - 1.0),  # BCE ~ 4e-18 at |logit| 40
         "nocs": batch["nocs"].clone(),
         "normals": batch["normals"].clone(),
     }
