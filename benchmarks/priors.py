@@ -1,7 +1,9 @@
 """Benchmark: one 612x512 four-angle RGB frame -> Stokes, DoLP, AoLP and the three normal priors.
 
 Side by side in one run:
-  ours        polarimetry (closed-form inverses, torch kernels, numpy in / numpy out)
+  ours        polarimetry (closed-form inverses, torch kernels, numpy in / numpy out): eager
+              (the public functions one by one) and compiled (``frame_features(compile=True)``:
+              the same cores fused by torch.compile; the one-off compile time is printed)
   (a) PPP-Net our re-implementation of the reference method (per-pixel least squares with
               numpy lstsq, 1000-entry theta tables inverted with scipy interp1d, the specular
               table split at Brewster's angle)
@@ -56,6 +58,11 @@ def ours(I):
     rho, phi = pol.dolp(S), pol.aolp(S)
     priors = pol.normal_priors(grey(S), ETA)  # grey Stokes -> (n_d, n_s1, n_s2)
     return S, rho, phi, priors
+
+
+def ours_compiled(I):
+    """The same work through frame_features' fused torch.compile kernels (numpy in / numpy out)."""
+    return pol.frame_features(I, ANGLES, ETA, compile=True)
 
 
 def ours_zeniths(I):
@@ -150,6 +157,10 @@ def main(argv=None):
         have_pa = False
         print("polanalyser not installed (pip install -e '.[bench]'): skipping (b)")
 
+    t0 = time.perf_counter()
+    ours_compiled(I32)  # compiles (once per shape / dtype)
+    t_compile = time.perf_counter() - t0
+    t_fused = timeit(ours_compiled, I32, repeats=args.repeats)
     t_ours32 = timeit(ours, I32, repeats=args.repeats)
     t_ours64 = timeit(ours, I64, repeats=args.repeats)
     t_ours_sdp = timeit(
@@ -167,12 +178,16 @@ def main(argv=None):
         f"{'ours float64: Stokes+DoLP+AoLP+3 priors':44s} {1e3 * t_ours64:10.1f} {t_ours64 / t_ours32:10.2f}"
     )
     print(f"{'(a) PPP-Net reference: same work':44s} {1e3 * t_ref:10.1f} {t_ref / t_ours32:10.1f}x slower")
+    print(
+        f"{'ours compiled (frame_features, compile=True)':44s} {1e3 * t_fused:10.1f} "
+        f"{t_ours32 / t_fused:10.1f}x faster  (first call, compiling: {t_compile:.1f} s)"
+    )
     print(f"{'ours float32: Stokes+DoLP+AoLP only':44s} {1e3 * t_ours_sdp:10.1f}")
     if have_pa:
         print(
             f"{'(b) polanalyser: Stokes+DoLP+AoLP':44s} {1e3 * t_pa:10.1f} {t_pa / t_ours_sdp:10.1f}x slower"
         )
-    print(f"speed-up vs (a): {t_ref / t_ours32:.1f}x (target >= 20x)")
+    print(f"speed-up vs (a): eager {t_ref / t_ours32:.1f}x, compiled {t_ref / t_fused:.1f}x (target >= 20x)")
     if have_pa:
         print(f"speed-up vs (b): {t_pa / t_ours_sdp:.2f}x (target >= 1.5x)")
 
@@ -191,6 +206,15 @@ def main(argv=None):
     I64_exact, _ = synth_frame(np.float64)  # not rounded through float32
     for name, I in [("ours float64", I64_exact), ("ours float32", I32)]:
         report(name, *ours_zeniths(I), pol.aolp(pol.stokes_from_intensities(I, ANGLES))[..., 0])
+    # compiled vs eager where both call the pixel valid (rounding can move a DoLP ~ 1 pixel across 1)
+    f, e = ours_compiled(I32), ours(I32)
+    both = f.valid & pol.normal_priors(grey(e[0]), ETA, return_valid=True)[3]
+    dn = max(float(np.abs(a - b)[both].max()) for a, b in zip(f[3:6], e[3], strict=True))
+    da = np.degrees(angle_err(f.aolp, e[2]).max())
+    print(
+        f"  {'ours compiled':16s} vs ours eager (float32): normals max |dn| {dn:.1e} "
+        f"({int((~both).sum())} px invalid in either), AoLP {da:.1e} deg"
+    )
     x, rho, aop = ref.stokes(I64_exact)
     xg = grey(x)
     report("(a) PPP-Net", *ref.zeniths(np.sqrt(xg[1] ** 2 + xg[2] ** 2) / xg[0]), aop[..., 0])

@@ -4,6 +4,7 @@ numpy arrays or torch tensors in -> the same kind out; any leading dims; float32
 autograd through torch. Conventions: see the README's "Conventions" section.
 """
 
+from .features import FrameFeatures, frame_features
 from .frames import RayFrames, ray_frames
 from .fresnel import (
     brewster_angle,
@@ -67,6 +68,8 @@ __all__ = [
     "normal_priors",
     "inverse_model",
     "InverseModel",
+    "frame_features",
+    "FrameFeatures",
     # sensor
     "NOMINAL_ANGLES_DEG",
     "MONO_RGB_WEIGHTS",

@@ -62,12 +62,21 @@ def normal_priors(
     St = St.movedim(ax, 0)
     if St.ndim < 3:
         raise ValueError(f"S: expected an image (component axis + H, W), got shape {tuple(St.shape)}")
-    H, W = St.shape[-2:]
     Kt = None
     if K is not None:
         (Kt,) = to_torch(K)
         if Kt.shape[-2:] != (3, 3):
             raise ValueError(f"K: expected (..., 3, 3), got shape {tuple(Kt.shape)}")
+    out = priors_from_stokes(St, e, Kt, eps)
+    return from_torch(out if return_valid else out[:3], as_np)
+
+
+def priors_from_stokes(St: torch.Tensor, e: torch.Tensor, Kt: torch.Tensor | None, eps: float):
+    """Torch core of ``normal_priors`` (no argument checks): S (3+, ..., H, W) with components first.
+
+    Returns (n_d, n_s1, n_s2, valid), normals (..., H, W, 3), valid (..., H, W).
+    """
+    H, W = St.shape[-2:]
     rho, ok = dolp(St, 0, eps, return_valid=True)
     # azimuth as (cos, sin) and zeniths as (sin, cos): algebraic, no trigonometry on the hot path
     cos_phi, sin_phi = aolp_cos_sin(torch.where(ok, St[1], 0 * St[1]), torch.where(ok, St[2], 0 * St[2]))
@@ -79,8 +88,7 @@ def normal_priors(
     # specular azimuth = AoLP - 90 deg: (cos, sin) -> (sin, -cos)
     n_s1 = _compose(sin1, cos1, sin_phi, -cos_phi, fr)
     n_s2 = _compose(sin2, cos2, sin_phi, -cos_phi, fr)
-    out = (n_d, n_s1, n_s2, ok) if return_valid else (n_d, n_s1, n_s2)
-    return from_torch(out, as_np)
+    return n_d, n_s1, n_s2, ok
 
 
 def _compose(sin_t, cos_t, cos_a, sin_a, fr: RayFrames) -> torch.Tensor:

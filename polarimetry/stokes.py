@@ -86,6 +86,18 @@ def stokes_from_intensities(
     as_np = not is_torch(I)
     (It,) = to_torch(I)
     ax = _component_axis(It, axis, A.shape[0], "I")
+    P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
+    S, valid = stokes_lsq(It, P, ax, return_valid)
+    return from_torch((S, valid) if return_valid else S, as_np)
+
+
+def stokes_lsq(It: torch.Tensor, P: torch.Tensor, ax: int, return_valid: bool):
+    """Torch core of ``stokes_from_intensities``: S = P @ I on axis ``ax`` with P = pinv(A) (3, N).
+
+    Returns (S, valid or None); non-finite intensities count as 0 and, in ``valid``, as invalid.
+    """
+    if torch.compiler.is_compiling():
+        return _stokes_lsq_unrolled(It, P, ax, return_valid)
     # one cheap reduction (NaN and inf propagate through a sum) decides whether the elementwise
     # finiteness pass is needed at all; an overflowing sum only costs the exact pass
     all_finite = bool(torch.isfinite(It.sum()))
@@ -93,9 +105,24 @@ def stokes_from_intensities(
     if not all_finite:
         It = torch.where(finite, It, torch.zeros_like(It))
     valid = (finite & (It >= 0)).all(dim=ax) if return_valid else None
-    P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
-    S = torch.tensordot(P, It.movedim(ax, 0), dims=1).movedim(0, ax).contiguous()
-    return from_torch((S, valid) if return_valid else S, as_np)
+    S = torch.tensordot(P, It.movedim(ax, 0), dims=1)
+    return S.movedim(0, ax).contiguous(), valid
+
+
+def _stokes_lsq_unrolled(It: torch.Tensor, P: torch.Tensor, ax: int, return_valid: bool):
+    """``stokes_lsq`` for torch.compile: the same values, written per angle and per component so
+    that everything (finiteness, validity, the N-term sums) fuses into one loop that reads each
+    intensity once; no data-dependent branch, no GEMM call (neither would fuse)."""
+    Im = It.movedim(ax, 0)
+    finite = [torch.isfinite(Im[i]) for i in range(Im.shape[0])]
+    Ic = [torch.where(f, Im[i], 0.0) for i, f in enumerate(finite)]
+    S = torch.stack([sum(P[k, i] * x for i, x in enumerate(Ic)) for k in range(3)])
+    valid = None
+    if return_valid:
+        valid = finite[0] & (Ic[0] >= 0)
+        for f, x in zip(finite[1:], Ic[1:], strict=True):
+            valid = valid & f & (x >= 0)
+    return S.movedim(0, ax).contiguous(), valid
 
 
 def intensities_from_stokes(S: ArrayLike, angles_deg: Sequence[float], axis: int = 0):
