@@ -7,6 +7,7 @@ default float dtype (torch).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -75,8 +76,40 @@ def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
     return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
 
 
+_TAN_15 = 2.0 - math.sqrt(3.0)  # tan(pi/12)
+_SQRT3 = math.sqrt(3.0)
+
+
+def atan2_series(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """atan2 from + - * / and selects only, for torch.compile: one fused loop instead of a libm call.
+
+    Octant reduction to t = min/max in [0, 1], then t > tan(15 deg) -> (sqrt3 t - 1) / (t + sqrt3)
+    (+ 30 deg), so |u| <= tan(15 deg) and the Taylor series to u^9 is exact to u^11 / 11 < 5e-8 rad.
+    Equals torch.atan2 to ~2e-7 rad (float32 rounding) for finite input, 0 at the origin; NaN when
+    both inputs are infinite (torch.atan2 gives +-45 / 135 deg there).
+    """
+    ax, ay = x.abs(), y.abs()
+    swap = ay > ax  # selects, not maximum/minimum: their gradient splits at ties
+    mx, mn = torch.where(swap, ay, ax), torch.where(swap, ax, ay)
+    t = mn / torch.where(mx > 0, mx, torch.ones_like(mx))  # [0, 1]
+    big = t > _TAN_15
+    u = torch.where(big, (_SQRT3 * t - 1.0) / (t + _SQRT3), t)
+    u2 = u * u
+    a = u * (1.0 + u2 * (-1.0 / 3 + u2 * (1.0 / 5 + u2 * (-1.0 / 7 + u2 * (1.0 / 9)))))
+    a = torch.where(big, a + math.pi / 6, a)
+    a = torch.where(swap, 0.5 * math.pi - a, a)
+    a = torch.where(x < 0, math.pi - a, a)
+    return torch.where(y < 0, -a, a)
+
+
 def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined."""
+    """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined.
+
+    Under torch.compile it is ``atan2_series`` (the vectorised libm atan2 was a quarter of the
+    fused frame kernel's time); eagerly torch.atan2.
+    """
+    if torch.compiler.is_compiling():
+        return atan2_series(y, x)  # 0 at the origin, and its gradient there is finite
     if not _needs_grad(x, y):  # torch.atan2(0, 0) is already 0
         return torch.atan2(y, x)
     nz = (x * x + y * y) > 0

@@ -70,3 +70,24 @@ def test_compiled_equals_eager():
             assert torch.equal(a, b), name
         else:
             torch.testing.assert_close(b, a, rtol=1e-5, atol=2e-5, msg=name)
+
+
+def test_atan2_series_equals_atan2_in_every_octant():
+    """The compile-path atan2 (series after octant reduction) against torch.atan2 on a dense grid."""
+    from polarimetry._backend import atan2_series
+
+    g = torch.linspace(-3.0, 3.0, 801, dtype=torch.float64)
+    y, x = torch.meshgrid(g, g, indexing="ij")
+    for dtype, tol in [(torch.float64, 1e-7), (torch.float32, 5e-7)]:
+        d = (atan2_series(y.to(dtype), x.to(dtype)).double() - torch.atan2(y, x)).abs()
+        d = torch.minimum(d, 2 * np.pi - d)  # +-pi on the negative x axis are the same angle
+        assert d.max().item() < tol, dtype
+    zero = torch.zeros(3)
+    torch.testing.assert_close(atan2_series(zero, zero), zero)  # the origin: 0, as torch.atan2(0, 0)
+    # the gradient matches d/dx atan2 = -y / r^2, d/dy = x / r^2 away from the origin
+    y1 = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64, requires_grad=True)
+    x1 = torch.tensor([-0.7, 0.4, 2.0], dtype=torch.float64, requires_grad=True)
+    atan2_series(y1, x1).sum().backward()
+    r2 = (x1 * x1 + y1 * y1).detach()
+    torch.testing.assert_close(x1.grad, -y1.detach() / r2, atol=1e-6, rtol=0)
+    torch.testing.assert_close(y1.grad, x1.detach() / r2, atol=1e-6, rtol=0)
