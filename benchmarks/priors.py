@@ -12,7 +12,7 @@ Side by side in one run:
 Prints the time of each, the ratios, and the accuracy of each method against the exact forward
 model the frame was synthesised from (theta in rad; AoLP only where DoLP is above noise).
 
-    python benchmarks/priors.py [--repeats 7] [--threads N]
+    python benchmarks/priors.py [--repeats 21] [--threads N]
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ def angle_err(a, b):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=21)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -206,15 +206,17 @@ def main(argv=None):
     I64_exact, _ = synth_frame(np.float64)  # not rounded through float32
     for name, I in [("ours float64", I64_exact), ("ours float32", I32)]:
         report(name, *ours_zeniths(I), pol.aolp(pol.stokes_from_intensities(I, ANGLES))[..., 0])
-    # compiled vs eager where both call the pixel valid (rounding can move a DoLP ~ 1 pixel across 1)
-    f, e = ours_compiled(I32), ours(I32)
-    both = f.valid & pol.normal_priors(grey(e[0]), ETA, return_valid=True)[3]
-    dn = max(float(np.abs(a - b)[both].max()) for a, b in zip(f[3:6], e[3], strict=True))
-    da = np.degrees(angle_err(f.aolp, e[2]).max())
-    print(
-        f"  {'ours compiled':16s} vs ours eager (float32): normals max |dn| {dn:.1e} "
-        f"({int((~both).sum())} px invalid in either), AoLP {da:.1e} deg"
-    )
+    # compiled vs eager where both call the pixel valid (rounding can move a DoLP ~ 1 pixel across 1);
+    # in float64 eager is the exact closed form (above), so this is the compiled kernel's own error
+    for name, I in [("compiled float64", I64_exact), ("compiled float32", I32)]:
+        f, e = ours_compiled(I), ours(I)
+        both = f.valid & pol.normal_priors(grey(e[0]), ETA, return_valid=True)[3]
+        dn = max(float(np.abs(a - b)[both].max()) for a, b in zip(f[3:6], e[3], strict=True))
+        da = np.degrees(angle_err(f.aolp, e[2]).max())
+        print(
+            f"  {'ours ' + name:16s} vs eager: normals max |dn| {dn:.1e} "
+            f"({int((~both).sum())} px invalid in either), AoLP {da:.1e} deg"
+        )
     x, rho, aop = ref.stokes(I64_exact)
     xg = grey(x)
     report("(a) PPP-Net", *ref.zeniths(np.sqrt(xg[1] ** 2 + xg[2] ** 2) / xg[0]), aop[..., 0])

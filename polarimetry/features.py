@@ -14,6 +14,7 @@ eagerly before the compiled region.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -39,18 +40,32 @@ class FrameFeatures(NamedTuple):
     valid: torch.Tensor  # (..., H, W) bool: finite, non-negative intensities, S0 > eps, DoLP <= 1
 
 
+# Masks cross the compiled regions as floats (1 / 0): inductor's bool stores are not vectorised and
+# cost more than the whole Stokes solve (5.4 vs 1.5 ms for 940k pixels on 2 cores).
+
+
 def _per_colour(I: torch.Tensor, P: torch.Tensor, eps: float, colour: bool):
-    """Stokes, DoLP, AoLP per colour channel (elementwise in I's own layout) + the grey Stokes."""
+    """Stokes, DoLP, AoLP per colour channel (elementwise in I's own layout), the grey Stokes and
+    the input validity (float 1 / 0; all colours valid)."""
     ax = I.ndim - (4 if colour else 3)  # the angle axis
     S, ok = stokes_lsq(I, P, ax, True)
     rho, phi = dolp(S, ax, eps), aolp(S, ax)
-    if colour:
-        return S, rho, phi, S.mean(-1).movedim(ax, 0).contiguous(), ok.all(-1)
-    return S, rho, phi, S.movedim(ax, 0).contiguous(), ok
+    ok = ok.to(S.dtype)
+    if not colour:
+        return S, rho, phi, S.movedim(ax, 0).contiguous(), ok
+    # colour mean and "all colours valid" as GEMVs over the contiguous trailing colour axis: a
+    # reduction over a length-3 innermost axis compiles to a scalar stride-3 loop (4 ms vs 2.5 ms)
+    C = S.shape[-1]
+    mean_c = torch.full((C, 1), 1.0 / C, dtype=S.dtype, device=S.device)
+    S_grey = (S.reshape(-1, C) @ mean_c).view(S.shape[:-1]).movedim(ax, 0)
+    n_ok = (ok.reshape(-1, C) @ torch.ones_like(mean_c)).view(ok.shape[:-1])
+    return S, rho, phi, S_grey, (n_ok > C - 0.5).to(S.dtype)
 
 
-def _priors(S_grey: torch.Tensor, eta: torch.Tensor, K, eps: float):
-    return priors_from_stokes(S_grey, eta, K, eps)
+def _priors(S_grey: torch.Tensor, ok_in: torch.Tensor, eta: torch.Tensor, K, eps: float):
+    """The priors of the grey Stokes and the combined validity (float 1 / 0)."""
+    n_d, n_s1, n_s2, ok = priors_from_stokes(S_grey, eta, K, eps)
+    return n_d, n_s1, n_s2, torch.where(ok, ok_in, 0.0)
 
 
 # Two compiled regions, not one: fused into one loop, the colour mean's stride-3 reads would make
@@ -62,6 +77,14 @@ def _compiled_fn(name: str):
     if name not in _compiled:
         _compiled[name] = torch.compile({"colour": _per_colour, "priors": _priors}[name], dynamic=False)
     return _compiled[name]
+
+
+@functools.lru_cache(maxsize=16)
+def _pinv(angles_deg: tuple[float, ...]) -> np.ndarray:
+    """Least-squares Stokes matrix (3, N) of an angle set (checks the angles; cached per set)."""
+    P = np.linalg.pinv(analyser_matrix(angles_deg))
+    P.flags.writeable = False
+    return P
 
 
 def frame_features(
@@ -93,7 +116,7 @@ def frame_features(
         I (..., N, H, W[, C]) -> stokes (..., 3, H, W[, C]), dolp / aolp (..., H, W[, C]),
         normals (..., H, W, 3), valid (..., H, W).
     """
-    P_np = np.linalg.pinv(analyser_matrix(angles_deg))  # checks the angles
+    P_np = _pinv(tuple(float(a) for a in np.asarray(angles_deg, dtype=np.float64).reshape(-1)))
     as_np = not is_torch(I, eta, K)
     It, e = to_torch(I, eta)
     check_eta(e)
@@ -107,9 +130,9 @@ def frame_features(
         Kt = Kt.to(It.dtype)
         if Kt.shape[-2:] != (3, 3):
             raise ValueError(f"K: expected (..., 3, 3), got shape {tuple(Kt.shape)}")
-    P = torch.as_tensor(P_np, dtype=It.dtype, device=It.device)
+    P = torch.tensor(P_np, dtype=It.dtype, device=It.device)  # a copy: the cached array is read-only
     per_colour = _compiled_fn("colour") if compile else _per_colour
     priors = _compiled_fn("priors") if compile else _priors
     S, rho, phi, S_grey, ok_in = per_colour(It, P, float(eps), colour)
-    n_d, n_s1, n_s2, ok = priors(S_grey, e.to(It.dtype), Kt, float(eps))
-    return from_torch(FrameFeatures(S, rho, phi, n_d, n_s1, n_s2, ok & ok_in), as_np)
+    n_d, n_s1, n_s2, ok = priors(S_grey, ok_in, e.to(It.dtype), Kt, float(eps))
+    return from_torch(FrameFeatures(S, rho, phi, n_d, n_s1, n_s2, ok > 0), as_np)
