@@ -6,10 +6,10 @@ It calls the same torch cores as ``stokes_from_intensities`` / ``dolp`` / ``aolp
 ``normal_priors`` (no formula lives here), so its values equal theirs.
 
 ``compile=True`` runs that composition through ``torch.compile``: the ~100 elementwise passes of the
-eager version fuse into a few loops, which is what makes the per-frame cost memory-bound rather than
-pass-bound (``benchmarks/priors.py``). The first call per input shape / dtype compiles (tens of
-seconds on a 2-core CPU; needs a C++ compiler); later calls reuse the kernel. Argument checks run
-eagerly before the compiled region.
+eager version fuse into a few loops (3.3-3.7x faster on a 612x512 RGB frame, ``benchmarks/priors.py``).
+The first call per input shape / dtype compiles (5 s with a warm inductor cache, up to ~2 min cold on
+a 2-core CPU; needs a C++ compiler); later calls reuse the kernels. Argument checks run eagerly
+before the compiled regions.
 """
 
 from __future__ import annotations

@@ -211,8 +211,8 @@ def _cpu_small() -> PretrainConfig:
             pnp_channels=64,
             pnp_fc=(256, 128),
         ),
-        # a small net trained from scratch for few steps: 1e-3 (PPP-Net's 2e-4 left L_R and L_xyz flat
-        # over 1500 steps; 16 crops overfit in 200 steps at 1e-3)
+        # a small net from scratch and few steps: Adam 1e-3 (PPP-Net's 2e-4 is for ImageNet-initialised
+        # ResNet-34s over 200 epochs); at 1e-3, 16 fixed crops overfit in 200 steps
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=50),
         # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core
         train=TrainConfig(batch_size=8, epochs=20, max_steps=1500, workers=1, log_every=10, ckpt_every=200),
