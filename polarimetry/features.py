@@ -14,16 +14,14 @@ before the compiled regions.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import numpy as np
 import torch
 
 from ._backend import ArrayLike, check_eta, from_torch, is_torch, to_torch
 from .priors import priors_from_stokes
-from .stokes import analyser_matrix, aolp, dolp, stokes_lsq
+from .stokes import aolp, dolp, lsq_matrix, stokes_lsq
 
 __all__ = ["FrameFeatures", "frame_features"]
 
@@ -79,14 +77,6 @@ def _compiled_fn(name: str):
     return _compiled[name]
 
 
-@functools.lru_cache(maxsize=16)
-def _pinv(angles_deg: tuple[float, ...]) -> np.ndarray:
-    """Least-squares Stokes matrix (3, N) of an angle set (checks the angles; cached per set)."""
-    P = np.linalg.pinv(analyser_matrix(angles_deg))
-    P.flags.writeable = False
-    return P
-
-
 def frame_features(
     I: ArrayLike,
     angles_deg: Sequence[float],
@@ -116,7 +106,7 @@ def frame_features(
         I (..., N, H, W[, C]) -> stokes (..., 3, H, W[, C]), dolp / aolp (..., H, W[, C]),
         normals (..., H, W, 3), valid (..., H, W).
     """
-    P_np = _pinv(tuple(float(a) for a in np.asarray(angles_deg, dtype=np.float64).reshape(-1)))
+    P_np = lsq_matrix(angles_deg)  # checks the angles
     as_np = not is_torch(I, eta, K)
     It, e = to_torch(I, eta)
     check_eta(e)

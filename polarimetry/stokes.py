@@ -7,6 +7,7 @@ I(phi) = 1/2 (S0 + S1 cos 2phi + S2 sin 2phi); AoLP = 1/2 atan2(S2, S1) mod pi; 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -50,6 +51,21 @@ def analyser_matrix(angles_deg: Sequence[float]) -> np.ndarray:
     return 0.5 * np.stack([np.ones_like(phi), np.cos(2 * phi), np.sin(2 * phi)], axis=1)
 
 
+def lsq_matrix(angles_deg: Sequence[float]) -> np.ndarray:
+    """pinv(analyser_matrix): S = P @ I, exact least squares for well-posed angle sets.
+
+    Checks the angles; cached per angle set (read-only array). Shape: (3, N) float64.
+    """
+    return _lsq_matrix(tuple(float(a) for a in np.asarray(angles_deg, dtype=np.float64).reshape(-1)))
+
+
+@functools.lru_cache(maxsize=16)
+def _lsq_matrix(angles_deg: tuple[float, ...]) -> np.ndarray:
+    P = np.linalg.pinv(analyser_matrix(angles_deg))
+    P.flags.writeable = False
+    return P
+
+
 def _component_axis(x: torch.Tensor, axis: int, size: int | Sequence[int], name: str) -> int:
     if x.ndim == 0:
         raise ValueError(f"{name}: expected an array with a component axis, got a scalar")
@@ -81,12 +97,11 @@ def stokes_from_intensities(
     Shape:
         I (..., N, ...) -> S (..., 3, ...), valid (...) without the component axis.
     """
-    A = analyser_matrix(angles_deg)
-    pinv = np.linalg.pinv(A)  # (3, N): exact for well-posed angle sets
+    pinv = lsq_matrix(angles_deg)
     as_np = not is_torch(I)
     (It,) = to_torch(I)
-    ax = _component_axis(It, axis, A.shape[0], "I")
-    P = torch.as_tensor(pinv, dtype=It.dtype, device=It.device)
+    ax = _component_axis(It, axis, pinv.shape[1], "I")
+    P = torch.tensor(pinv, dtype=It.dtype, device=It.device)  # a copy: the cached array is read-only
     S, valid = stokes_lsq(It, P, ax, return_valid)
     return from_torch((S, valid) if return_valid else S, as_np)
 
