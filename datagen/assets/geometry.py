@@ -4,7 +4,7 @@ All functions are deterministic (no randomness, fixed tessellation) and work in 
 "tube" here is a sequence of rings closed by two apex points, which covers bodies of revolution
 (apexes on the axis), lofts (apexes at the ends of a handle or blade) and swept tubes; each is a
 closed, consistently oriented genus-0 surface by construction. Pieces that overlap are merged with
-manifold3d's exact boolean union.
+manifold3d's exact boolean union, whose output is cleaned of zero-height (sliver) triangles.
 """
 
 from __future__ import annotations
@@ -143,7 +143,65 @@ def union(parts: list[tuple[np.ndarray, np.ndarray]], minus: list[tuple[np.ndarr
         result = result - m3d.Manifold.batch_boolean(solids(minus), m3d.OpType.Add)
     out = result.to_mesh64()
     V = np.asarray(out.vert_properties, np.float64)[:, :3].copy()
-    return V, np.asarray(out.tri_verts, np.int64).copy()
+    # manifold3d's output tessellation changes between releases (4.0 leaves sliver triangles that 3.5
+    # did not), so the result is cleaned here rather than trusted
+    return remove_degenerate_faces(V, np.asarray(out.tri_verts, np.int64).copy())
+
+
+DEGENERATE_HEIGHT = 1e-4  # a triangle lower than this (mesh units: 0.1 um for mm) over its longest edge
+
+
+def remove_degenerate_faces(
+    V: np.ndarray, F: np.ndarray, min_height: float = DEGENERATE_HEIGHT, max_iter: int = 1000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Remove zero-height triangles from a closed, consistently oriented mesh, keeping it closed.
+
+    A degenerate triangle is a *needle* (its shortest edge is below ``min_height``: the edge is
+    collapsed to its midpoint, which deletes the two triangles sharing it) or a *cap* (three distinct,
+    almost collinear vertices: its longest edge is flipped with the neighbouring triangle, which
+    splits that neighbour in two through the cap's middle vertex). Both operations keep every edge
+    shared by exactly two faces with opposite orientation, so watertightness, orientation and volume
+    are preserved. Unreferenced vertices are dropped; the order of the others is kept.
+
+    Shape: V (N, 3), F (K, 3) -> V' (N', 3), F' (K', 3).
+    """
+    V = np.asarray(V, np.float64).copy()
+    F = np.asarray(F, np.int64).copy()
+    for _ in range(max_iter):
+        P = V[F]
+        edge = np.linalg.norm(P[:, [1, 2, 0]] - P, axis=2)  # edge k joins corners k and k+1
+        longest = edge.max(1)
+        height = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1) / np.maximum(
+            longest, 1e-300
+        )
+        bad = np.flatnonzero(height < min_height)
+        if len(bad) == 0:
+            break
+        f = bad[np.argmin(height[bad])]
+        k_short, k_long = int(np.argmin(edge[f])), int(np.argmax(edge[f]))
+        if edge[f, k_short] < min_height:
+            a, b = F[f, k_short], F[f, (k_short + 1) % 3]
+            V[a] = 0.5 * (V[a] + V[b])
+            F[F == b] = a
+            F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+            continue
+        a, b, c = F[f, k_long], F[f, (k_long + 1) % 3], F[f, (k_long + 2) % 3]  # c lies on edge a-b
+        # the neighbour holds the directed edge b -> a: (b, a, d) up to rotation
+        hit = np.flatnonzero(((F == b) & (np.roll(F, -1, axis=1) == a)).any(1))
+        if len(hit) != 1:
+            raise ValueError("remove_degenerate_faces: the mesh is not closed and consistently oriented")
+        g = hit[0]
+        d = int(F[g][(F[g] != a) & (F[g] != b)][0])
+        if d == c or (((F == c) & (np.roll(F, -1, axis=1) == d)).any()):
+            raise ValueError("remove_degenerate_faces: cannot flip a degenerate triangle (edge exists)")
+        F[f] = (c, a, d)
+        F[g] = (c, d, b)
+    else:
+        raise ValueError(f"remove_degenerate_faces: still degenerate after {max_iter} operations")
+    used = np.zeros(len(V), bool)
+    used[F.reshape(-1)] = True
+    new_index = np.cumsum(used) - 1
+    return V[used], new_index[F]
 
 
 def crease_normals(V: np.ndarray, F: np.ndarray, crease_deg: float = DEFAULT_CREASE_DEG):

@@ -88,6 +88,47 @@ def test_builtin_physical_volumes(models):
     assert 80 <= vol["cup"] <= 200  # ceramic only
 
 
+def _split_face(V, F, f):
+    """Split face f = (a, b, c) at the midpoint m of edge a-b, leaving the zero-area cap (a, b, m)."""
+    a, b, c = F[f]
+    V = np.vstack([V, 0.5 * (V[a] + V[b])])
+    m = len(V) - 1
+    F = np.vstack([np.delete(F, f, axis=0), [(a, m, c), (m, b, c), (a, b, m)]])
+    return V, F
+
+
+def _degenerate_count(V, F):
+    return int(np.sum(trimesh.Trimesh(V, F, process=False).area_faces < 1e-9))
+
+
+def test_remove_degenerate_faces_flips_caps_and_collapses_needles():
+    """Slivers as boolean back-ends leave them: the cleaned mesh is closed, outward and keeps its volume."""
+    box = trimesh.creation.box((10.0, 20.0, 30.0))
+    V, F = np.asarray(box.vertices, float), np.asarray(box.faces, np.int64)
+    # a cap: three distinct collinear vertices, the mesh still closed
+    Vc, Fc = _split_face(V, F, 0)
+    assert _degenerate_count(Vc, Fc) == 1 and trimesh.Trimesh(Vc, Fc, process=False).is_watertight
+    V2, F2 = g.remove_degenerate_faces(Vc, Fc)
+    m2 = trimesh.Trimesh(V2, F2, process=False)
+    assert _degenerate_count(V2, F2) == 0 and len(F2) == len(Fc)
+    assert m2.is_watertight and m2.is_winding_consistent
+    assert g.signed_volume(V2, F2) == pytest.approx(6000.0, rel=1e-12)
+    # a needle: the midpoint vertex moved to within 1e-6 of a corner, two faces share the tiny edge
+    a = Fc[-1, 0]
+    Vn = Vc.copy()
+    Vn[-1] = Vn[a] + 1e-6
+    V3, F3 = g.remove_degenerate_faces(Vn, Fc)
+    m3 = trimesh.Trimesh(V3, F3, process=False)
+    assert _degenerate_count(V3, F3) == 0 and len(V3) == len(V) and len(F3) == len(F)
+    assert m3.is_watertight and m3.is_winding_consistent
+    assert g.signed_volume(V3, F3) == pytest.approx(6000.0, rel=1e-6)
+    # an open mesh cannot be repaired this way: said, not silently broken
+    a, b = Fc[-1, :2]
+    neighbour = ((Fc == b) & (np.roll(Fc, -1, axis=1) == a)).any(1)
+    with pytest.raises(ValueError, match="not closed"):
+        g.remove_degenerate_faces(Vc, Fc[~neighbour])
+
+
 def test_revolve_volume_matches_pappus():
     """A faceted body of revolution holds exactly N sin(2pi/N) / (2pi) of the smooth body's volume."""
     prof = np.array([(0, 0), (10, 0), (10, 5), (4, 12), (6, 20), (0, 20)], float)
