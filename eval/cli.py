@@ -1,5 +1,6 @@
-"""``polar6d evaluate``: score a BOP results CSV on any BOP dataset (ADD, ADD-S, ADD(-S), AUC, re, te,
-and with ``--roi`` the normal-angle metrics and mask IoU of the predicted ROI maps).
+"""``polar6d evaluate``: score a BOP results CSV on any BOP dataset (ADD, ADD-S, ADD(-S), ADD(-S) with
+the GT translation, AUC, re, te, and with ``--roi`` the normal-angle metrics and mask IoU of the
+predicted ROI maps). ``--min-visib F`` scores only GT instances with visib_fract >= F.
 
 Needs only DATA/models (PLY in mm + models_info.json [+ objects.json for names]) and
 DATA/SPLIT/*/scene_gt.json; ``--roi`` also reads normal/ and mask_visib/. Prints per-object tables;
@@ -48,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="comma-separated obj_ids scored with ADD-S in ADD(-S) (default: objects whose models_info "
         "lists symmetries_discrete / symmetries_continuous; '' = none)",
+    )
+    parser.add_argument(
+        "--min-visib",
+        type=float,
+        default=0.0,
+        metavar="F",
+        help="count only GT instances with visib_fract >= F (scene_gt_info.json); the others are neither "
+        "hits nor misses and estimates matched to them are dropped (default 0: all instances)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -114,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--threshold must be a positive number, got {args.threshold}")
     if not (math.isfinite(args.auc_max_mm) and args.auc_max_mm > 0):
         raise UserError(f"--auc-max-mm must be a positive number, got {args.auc_max_mm}")
+    if not (math.isfinite(args.min_visib) and 0 <= args.min_visib <= 1):
+        raise UserError(f"--min-visib must be a fraction in [0, 1], got {args.min_visib}")
     symmetric = _parse_ids(args.symmetric)
     progress = not args.no_progress
     try:
@@ -132,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
             symmetric_ids=symmetric,
             source=str(args.results),
             progress=progress,
+            min_visib=args.min_visib,
         )
         if roi is not None:
             evaluate_normals(args.data, args.split, result, roi, progress=progress)
@@ -144,7 +156,12 @@ def run(args: argparse.Namespace) -> int:
             f"without ground truth in split '{args.split}' (ignored)",
             file=sys.stderr,
         )
-    print(f"{args.results} on {args.data}/{args.split}: recall at {args.threshold:g} x diameter (%)")
+    visib = ""
+    if args.min_visib > 0:
+        n_ex = result.summary["settings"]["n_gt_excluded"]
+        visib = f", GT instances with visib_fract >= {args.min_visib:g} ({n_ex} excluded)"
+    print(f"{args.results} on {args.data}/{args.split}: recall at {args.threshold:g} x diameter (%){visib}")
+    print("gt-t ADD(-S): with the GT translation substituted; re / te over matched instances (med = median)")
     print(pose_table(result.summary, args.threshold))
     if roi is not None:
         print("\nnormal angles inside the GT visible mask of each matched ROI")

@@ -18,6 +18,19 @@ Per-instance errors for AUC, means and plots use the same greedy matching by ADD
 threshold (every finite-error estimate among the top-k takes its nearest free instance; NaN errors never
 match), so a GT instance has one error — infinite if nothing matched it. With one instance per object
 per image (the usual case) both matchings give the same pair.
+
+``ad_gt_t`` (rotation alone): each GT instance's estimate from that threshold-free pairing (the one
+that gives re / te) is scored again with the GT instance's translation in place of its own; a hit iff
+that ADD(-S) / diameter < threshold. With exact translations it equals ADD(-S) recall (one instance per
+object per image); with exact rotations every instance with an estimate is a hit, however wrong the
+translations are.
+
+``min_visib`` (``scene_gt_info.json``'s ``visib_fract``): GT instances below it are excluded — neither
+hits nor misses. They still take part in the matching above (top-k counts them, estimates may take
+them), and an estimate matched to an excluded instance is dropped with it rather than counted as false
+or handed to another instance. bop_toolkit instead limits top-k to its targets and never matches an
+invalid GT; the rule here keeps an estimate of a hidden instance from displacing or stealing a visible
+one's. With ``min_visib = 0`` (the default) nothing is excluded and scene_gt_info.json is not read.
 """
 
 from __future__ import annotations
@@ -39,6 +52,7 @@ from datagen.layout import (
     read_model_points_mm,
     read_models_info,
     read_scene_gt,
+    read_scene_gt_info,
     scene_dir,
 )
 
@@ -47,6 +61,8 @@ from .results import PoseEstimate, RoiPredictions, resample_nearest
 from .symmetry import is_symmetric, symmetry_transforms
 
 ERROR_TYPES = ("add", "adds", "ad")
+# ERROR_TYPES + ADD(-S) with the GT translation substituted (see the module docstring)
+INSTANCE_ERRORS = (*ERROR_TYPES, "ad_gt_t")
 
 
 class EvalError(ValueError):
@@ -61,6 +77,7 @@ class GtInstance:
     obj_id: int
     R: np.ndarray  # (3, 3) R_cam_obj
     t_mm: np.ndarray  # (3,)
+    visib_fract: float = float("nan")  # from scene_gt_info.json; NaN when not read (min_visib = 0)
 
 
 @dataclass
@@ -69,10 +86,10 @@ class InstanceResult:
 
     gt: GtInstance
     est_index: int = -1
-    errors_mm: dict = field(default_factory=lambda: dict.fromkeys(ERROR_TYPES, float("inf")))
+    errors_mm: dict = field(default_factory=lambda: dict.fromkeys(INSTANCE_ERRORS, float("inf")))
     re_deg: float = float("nan")
     te_mm: float = float("nan")
-    hit: dict = field(default_factory=lambda: dict.fromkeys(ERROR_TYPES, False))
+    hit: dict = field(default_factory=lambda: dict.fromkeys(INSTANCE_ERRORS, False))
 
 
 @dataclass
@@ -88,18 +105,22 @@ class ObjectModel:
 
 @dataclass
 class EvalResult:
-    instances: list[InstanceResult]
+    instances: list[InstanceResult]  # the counted ones (visib_fract >= min_visib)
     objects: dict[int, ObjectModel]
     n_est: dict[int, int]  # estimates per object on images with GT
     n_est_ignored: int  # estimates on images of the split without GT (or not in the split)
     summary: dict  # the JSON document (see ``summarise``)
+    excluded: list[InstanceResult] = field(default_factory=list)  # below min_visib, with their matches
 
 
 # -------------------------------------------------------------------------------------- inputs
 
 
-def load_gt(root: str | Path, split: str) -> dict[tuple[int, int], list[GtInstance]]:
-    """All GT instances of a split, keyed by (scene_id, im_id); gt_id = index in scene_gt.json."""
+def load_gt(
+    root: str | Path, split: str, with_visib: bool = False
+) -> dict[tuple[int, int], list[GtInstance]]:
+    """All GT instances of a split, keyed by (scene_id, im_id); gt_id = index in scene_gt.json.
+    ``with_visib`` also reads each instance's ``visib_fract`` from scene_gt_info.json."""
     try:
         scenes = list_scenes(root, split)
     except FileNotFoundError as e:
@@ -114,12 +135,43 @@ def load_gt(root: str | Path, split: str) -> dict[tuple[int, int], list[GtInstan
         except (FileNotFoundError, ValueError, KeyError, TypeError) as e:
             msg = str(e) if str(path) in str(e) else f"{path}: {type(e).__name__}: {e}"
             raise EvalError(msg) from None
+        visib = _load_visib(root, split, scene_id, scene_gt) if with_visib else {}
         for im_id, insts in scene_gt.items():
             gt[(scene_id, im_id)] = [
-                GtInstance(scene_id, im_id, k, int(g["obj_id"]), g["cam_R_m2c"], g["cam_t_m2c"])
+                GtInstance(
+                    scene_id,
+                    im_id,
+                    k,
+                    int(g["obj_id"]),
+                    g["cam_R_m2c"],
+                    g["cam_t_m2c"],
+                    visib[im_id][k] if with_visib else float("nan"),
+                )
                 for k, g in enumerate(insts)
             ]
     return gt
+
+
+def _load_visib(root, split, scene_id, scene_gt: dict) -> dict[int, list[float]]:
+    """visib_fract per image and gt_id from scene_gt_info.json, checked against scene_gt.json."""
+    path = scene_dir(root, split, scene_id) / "scene_gt_info.json"
+    if not path.is_file():
+        raise EvalError(f"{path}: not found (needed for --min-visib)")
+    try:
+        info = read_scene_gt_info(root, split, scene_id)
+    except (ValueError, TypeError, AttributeError) as e:
+        raise EvalError(str(e) if str(path) in str(e) else f"{path}: {type(e).__name__}: {e}") from None
+    out = {}
+    for im_id, insts in scene_gt.items():
+        entries = info.get(im_id)
+        if not isinstance(entries, list) or len(entries) != len(insts):
+            n = len(entries) if isinstance(entries, list) else "no"
+            raise EvalError(f"{path}: image {im_id} has {n} entries, scene_gt.json has {len(insts)}")
+        try:
+            out[im_id] = [float(e["visib_fract"]) for e in entries]
+        except (KeyError, TypeError, ValueError):
+            raise EvalError(f"{path}: image {im_id}: every entry needs a numeric 'visib_fract'") from None
+    return out
 
 
 def load_objects(
@@ -197,12 +249,14 @@ def evaluate_poses(
     symmetric_ids: set[int] | None = None,
     source: str = "results",
     progress: bool = False,
+    min_visib: float = 0.0,
 ) -> EvalResult:
     """Score ``estimates`` against the split's GT (see the module docstring for the matching).
 
-    ``source`` names the estimates' file in error messages.
+    ``source`` names the estimates' file in error messages. ``min_visib`` > 0 counts only GT instances
+    with ``visib_fract >= min_visib`` (the others go to ``EvalResult.excluded``).
     """
-    gt = load_gt(root, split)
+    gt = load_gt(root, split, with_visib=min_visib > 0)
     gt_obj_ids = {g.obj_id for insts in gt.values() for g in insts}
     info = _models_info_or_error(root)
     for e in estimates:
@@ -220,7 +274,7 @@ def evaluate_poses(
         by_group[(e.scene_id, e.im_id, e.obj_id)].append(i)
         n_est[e.obj_id] += 1
 
-    instances: list[InstanceResult] = []
+    all_instances: list[InstanceResult] = []
     groups = []
     for (scene_id, im_id), insts in sorted(gt.items()):
         for obj_id in sorted({g.obj_id for g in insts}):
@@ -229,7 +283,7 @@ def evaluate_poses(
 
     for scene_id, im_id, obj_id, gts in tqdm(groups, desc="evaluate", unit="obj-im", disable=not progress):
         res = [InstanceResult(gt=g) for g in gts]
-        instances.extend(res)
+        all_instances.extend(res)
         est_idx = by_group.get((scene_id, im_id, obj_id), [])
         # top-k by score, stable for ties (python's sort is stable; negate instead of reverse=True)
         est_idx = sorted(est_idx, key=lambda i: -estimates[i].score)[: len(gts)]
@@ -237,16 +291,28 @@ def evaluate_poses(
             continue
         _score_group(objects[obj_id], [estimates[i] for i in est_idx], est_idx, res, threshold)
 
-    summary = summarise(instances, objects, n_est, threshold, auc_max_mm)
+    # exclusion after matching: excluded instances keep the estimates they took (module docstring)
+    def counted(r: InstanceResult) -> bool:
+        return min_visib <= 0 or r.gt.visib_fract >= min_visib
+
+    instances = [r for r in all_instances if counted(r)]
+    excluded = [r for r in all_instances if not counted(r)]
+    n_excluded: dict[int, int] = defaultdict(int)
+    for r in excluded:
+        n_excluded[r.gt.obj_id] += 1
+    summary = summarise(instances, objects, n_est, threshold, auc_max_mm, n_excluded)
     summary["settings"] = {
         "data": str(root),
         "split": split,
         "results": source,
         "threshold": threshold,
         "auc_max_mm": auc_max_mm,
+        "min_visib": min_visib,
+        "n_gt_excluded": len(excluded),
+        "n_est_dropped": sum(r.est_index >= 0 for r in excluded),
         "n_est_ignored": n_ignored,
     }
-    return EvalResult(instances, objects, dict(n_est), n_ignored, summary)
+    return EvalResult(instances, objects, dict(n_est), n_ignored, summary, excluded)
 
 
 def _models_info_or_error(root) -> dict:
@@ -283,6 +349,11 @@ def _score_group(obj: ObjectModel, ests: list[PoseEstimate], est_idx: list[int],
         inst, e = res[c], ests[r]
         inst.est_index = est_idx[r]
         inst.errors_mm = {k: float(err[k][r, c]) for k in ERROR_TYPES}
+        # the rotation alone: this pair's ADD(-S) with the GT translation in place of the estimate's
+        g = inst.gt
+        e_gt_t = metrics.ad(e.R, g.t_mm, g.R, g.t_mm, obj.points_mm, obj.symmetric)
+        inst.errors_mm["ad_gt_t"] = e_gt_t
+        inst.hit["ad_gt_t"] = bool(e_gt_t / obj.diameter_mm < threshold)
         if obj.symmetric:
             inst.re_deg, inst.te_mm = metrics.re_te_sym(
                 e.R, e.t_mm, inst.gt.R, inst.gt.t_mm, obj.sym_R, obj.sym_t
@@ -306,10 +377,13 @@ def _nanmedian(x) -> float:
     return float(np.median(x)) if x.size else float("nan")
 
 
-def summarise(instances, objects, n_est, threshold, auc_max_mm) -> dict:
-    """The JSON document: per object (keyed by str(obj_id)) recall percentages (unrounded), AUC of
-    ADD(-S) over [0, auc_max_mm] in percent, mean / median rotation (deg, symmetry-aware) and translation
-    (mm) errors over matched instances; ``mean`` = unweighted mean over objects (sums for counts)."""
+def summarise(instances, objects, n_est, threshold, auc_max_mm, n_excluded=None) -> dict:
+    """The JSON document: per object (keyed by str(obj_id)) recall percentages (unrounded: add, adds,
+    ad and ad_gt_t = ADD(-S) with the GT translation), AUC of ADD(-S) over [0, auc_max_mm] in percent,
+    mean / median rotation (deg, symmetry-aware) and translation (mm) errors over matched instances;
+    ``n_gt`` counts the scored instances, ``n_gt_excluded`` those below min_visib (an object with none
+    scored is left out); ``mean`` = unweighted mean over objects (sums for counts)."""
+    n_excluded = n_excluded or {}
     per_obj: dict[str, dict] = {}
     for obj_id, obj in sorted(objects.items()):
         insts = [r for r in instances if r.gt.obj_id == obj_id]
@@ -321,10 +395,11 @@ def summarise(instances, objects, n_est, threshold, auc_max_mm) -> dict:
             "symmetric": obj.symmetric,
             "diameter_mm": obj.diameter_mm,
             "n_gt": n_gt,
+            "n_gt_excluded": int(n_excluded.get(obj_id, 0)),
             "n_est": int(n_est.get(obj_id, 0)),
             "n_matched": sum(r.est_index >= 0 for r in insts),
         }
-        for k in ERROR_TYPES:
+        for k in INSTANCE_ERRORS:
             row[k] = 100.0 * sum(r.hit[k] for r in insts) / n_gt
         row["auc_ad"] = 100.0 * metrics.auc([r.errors_mm["ad"] for r in insts], auc_max_mm)
         row["re_deg_mean"] = _nanmean([r.re_deg for r in insts])
@@ -335,9 +410,9 @@ def summarise(instances, objects, n_est, threshold, auc_max_mm) -> dict:
     mean: dict = {}
     if per_obj:
         rows = list(per_obj.values())
-        for k in ("n_gt", "n_est", "n_matched"):
+        for k in ("n_gt", "n_gt_excluded", "n_est", "n_matched"):
             mean[k] = int(sum(r[k] for r in rows))
-        for k in (*ERROR_TYPES, "auc_ad", "re_deg_mean", "te_mm_mean", "re_deg_median", "te_mm_median"):
+        for k in (*INSTANCE_ERRORS, "auc_ad", "re_deg_mean", "te_mm_mean", "re_deg_median", "te_mm_median"):
             mean[k] = _nanmean([r[k] for r in rows])
     return {"objects": per_obj, "mean": mean}
 
@@ -353,7 +428,8 @@ def evaluate_normals(
     For each GT instance with a matched estimate, the GT normals (``normal/{im}.exr``) and the GT visible
     mask (``mask_visib/{im}_{gt}.png``) are resampled into that estimate's ROI box (nearest, see
     ``results.resample_nearest``); the angles are taken inside the resampled GT mask and pooled over all
-    the object's ROIs (every pixel counts once). Unmatched (extra) estimates are ignored.
+    the object's ROIs (every pixel counts once). Unmatched (extra) estimates and those matched to
+    instances excluded by min_visib are ignored.
     Adds ``normals`` to each object of ``result.summary`` (and the mean over objects) and returns them.
     """
     from tqdm import tqdm

@@ -26,9 +26,10 @@ def _render(header: list[str], rows: list[list[str]], footer: bool) -> str:
 
 
 def pose_table(summary: dict, threshold: float = 0.1) -> str:
-    """Per-object recall table: ADD, ADD-S, ADD(-S) (percent at ``threshold`` x diameter), AUC of
-    ADD(-S), mean rotation / translation error; last row the mean over objects. ``*`` marks objects scored
-    with ADD-S in the ADD(-S) column."""
+    """Per-object recall table: ADD, ADD-S, ADD(-S) (percent at ``threshold`` x diameter), ADD(-S) with
+    the GT translation substituted (``gt-t``: the rotation alone), AUC of ADD(-S), mean and median
+    rotation / translation error; last row the mean over objects. ``*`` marks objects scored with ADD-S
+    in the ADD(-S) columns."""
     pct = f"{threshold:g}d"
     header = [
         "object",
@@ -36,40 +37,37 @@ def pose_table(summary: dict, threshold: float = 0.1) -> str:
         f"ADD<{pct}",
         f"ADD-S<{pct}",
         f"ADD(-S)<{pct}",
+        f"gt-t ADD(-S)<{pct}",
         "AUC ADD(-S)",
         "re deg",
+        "re med",
         "te mm",
+        "te med",
     ]
+
+    def cells(label: str, r: dict) -> list[str]:
+        return [
+            label,
+            str(r["n_gt"]),
+            _fmt(r["add"]),
+            _fmt(r["adds"]),
+            _fmt(r["ad"]),
+            _fmt(r.get("ad_gt_t")),
+            _fmt(r["auc_ad"]),
+            _fmt(r["re_deg_mean"], 2),
+            _fmt(r.get("re_deg_median"), 2),
+            _fmt(r["te_mm_mean"], 2),
+            _fmt(r.get("te_mm_median"), 2),
+        ]
+
     rows = []
     for obj_id, r in summary["objects"].items():
         name = r.get("name", obj_id)
         label = f"{name}{'*' if r.get('symmetric') else ''}" + ("" if name == obj_id else f" ({obj_id})")
-        rows.append(
-            [
-                label,
-                str(r["n_gt"]),
-                _fmt(r["add"]),
-                _fmt(r["adds"]),
-                _fmt(r["ad"]),
-                _fmt(r["auc_ad"]),
-                _fmt(r["re_deg_mean"], 2),
-                _fmt(r["te_mm_mean"], 2),
-            ]
-        )
+        rows.append(cells(label, r))
     m = summary.get("mean") or {}
     if m:
-        rows.append(
-            [
-                "mean",
-                str(m["n_gt"]),
-                _fmt(m["add"]),
-                _fmt(m["adds"]),
-                _fmt(m["ad"]),
-                _fmt(m["auc_ad"]),
-                _fmt(m["re_deg_mean"], 2),
-                _fmt(m["te_mm_mean"], 2),
-            ]
-        )
+        rows.append(cells("mean", m))
     return _render(header, rows, footer=bool(m))
 
 

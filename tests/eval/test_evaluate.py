@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 
 import numpy as np
@@ -168,6 +169,184 @@ def test_evaluate_expected_recall(dataset):
     assert s["2"]["re_deg_mean"] <= 0.5 * 360 / math.ceil(math.pi / 0.01) / 7 + 1e-9
     e1 = np.array([5, 15, np.inf, 20, np.inf, 10, 9.999])
     assert s["1"]["auc_ad"] == pytest.approx(100 * np.mean(np.clip(1 - e1 / 100, 0, 1)), rel=1e-12)
+
+
+def test_ad_gt_t_on_the_fixture(dataset):
+    # every estimate has an exact (or symmetry-equivalent) rotation: ad_gt_t counts each matched
+    # instance however far its translation is; obj1 im 2 (no estimate) and im 4 (wrong object) stay misses
+    s = evaluate_poses(dataset["root"], "test", dataset["ests"]).summary
+    assert s["objects"]["1"]["ad_gt_t"] == pytest.approx(100 * 5 / 7, rel=1e-12)
+    assert s["objects"]["2"]["ad_gt_t"] == s["objects"]["3"]["ad_gt_t"] == 100.0
+    assert s["mean"]["ad_gt_t"] == pytest.approx((500 / 7 + 200) / 3, rel=1e-12)
+    assert s["objects"]["1"]["te_mm_median"] == pytest.approx(10.0, abs=1e-9)  # of 5, 9.999, 10, 15, 20
+    assert s["settings"]["min_visib"] == 0.0 and s["settings"]["n_gt_excluded"] == 0
+
+
+@pytest.fixture(scope="module")
+def rot_dataset(tmp_path_factory):
+    """A box (diameter 100) and a symmetric cylinder, one instance each in 8 images, rotations spread."""
+    root = tmp_path_factory.mktemp("bop_rot")
+    meshes = {
+        1: trimesh.creation.box(extents=(36.0, 48.0, 80.0)),
+        2: trimesh.creation.cylinder(radius=30.0, height=100.0, sections=32),
+    }
+    sym = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    make_models(root, meshes, {2: sym})
+    rng = np.random.default_rng(3)
+    R_gt = Rotation.random(16, random_state=rng).as_matrix()
+    t_gt = [np.array([x, 0.0, 800.0]) for x in (-150.0, 150.0)]
+    write_scene_gt(
+        root, "test", 0, {im: [(1, R_gt[2 * im], t_gt[0]), (2, R_gt[2 * im + 1], t_gt[1])] for im in range(8)}
+    )
+    # rotation errors from 0 to 35 degrees about random axes: some within 0.1 d, some not
+    angles = np.radians([0.0, 2.0, 5.0, 8.0, 12.0, 18.0, 25.0, 35.0])
+    axes = Rotation.random(16, random_state=rng).as_rotvec()
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    dR = [Rotation.from_rotvec(axes[k] * angles[k // 2]).as_matrix() for k in range(16)]
+    t_off = [np.array([0.0, 0.0, 30.0 + 40.0 * k]) for k in range(16)]  # 30 .. 630 mm: all misses
+    exact_R = [
+        est(0, im, o, 0.9, R_gt[2 * im + o - 1], t_gt[o - 1] + t_off[2 * im + o - 1])
+        for im in range(8)
+        for o in (1, 2)
+    ]
+    exact_t = [
+        est(0, im, o, 0.9, dR[2 * im + o - 1] @ R_gt[2 * im + o - 1], t_gt[o - 1])
+        for im in range(8)
+        for o in (1, 2)
+    ]
+    return {"root": root, "exact_R": exact_R, "exact_t": exact_t}
+
+
+def test_ad_gt_t_is_the_rotation_half(rot_dataset):
+    s = evaluate_poses(rot_dataset["root"], "test", rot_dataset["exact_R"]).summary
+    for k in ("1", "2"):
+        assert s["objects"][k]["ad"] == 0.0  # translations 30 mm and more off
+        assert s["objects"][k]["ad_gt_t"] == 100.0
+    assert s["mean"]["ad_gt_t"] == 100.0
+    s = evaluate_poses(rot_dataset["root"], "test", rot_dataset["exact_t"]).summary
+    for k in ("1", "2"):
+        r = s["objects"][k]
+        assert 0.0 < r["ad"] < 100.0  # the spread of rotation errors makes this test non-trivial
+        assert r["ad_gt_t"] == r["ad"]
+        assert r["te_mm_median"] == pytest.approx(0.0, abs=1e-9)
+    assert s["objects"]["2"]["symmetric"] is True
+    assert s["mean"]["ad_gt_t"] == s["mean"]["ad"]
+
+
+def write_scene_gt_info(root, split, scene_id, visib: dict[int, list[float]]):
+    info = {str(im): [{"visib_fract": v} for v in fr] for im, fr in visib.items()}
+    write_json(scene_dir(root, split, scene_id) / "scene_gt_info.json", info)
+
+
+@pytest.fixture()
+def visib_dataset(tmp_path):
+    """Box (diameter 100, threshold 10 mm) instances with chosen visib_fract; cylinder only hidden."""
+    root = tmp_path / "bop_visib"
+    meshes = {
+        1: trimesh.creation.box(extents=(36.0, 48.0, 80.0)),
+        2: trimesh.creation.cylinder(radius=30.0, height=100.0, sections=32),
+    }
+    make_models(root, meshes, names={1: "box", 2: "cyl"})
+    gt = {
+        0: [(1, I3, z(700)), (1, I3, z(708))],  # A hidden (0.05), B visible (0.8)
+        1: [(1, I3, z(500))],  # hidden (0.05), badly estimated
+        2: [(1, I3, z(500))],  # exactly 0.1: counted
+        3: [(1, I3, z(500)), (2, I3, z(900, (200, 0, 0)))],  # box 0.5, no estimate; cylinder hidden
+    }
+    write_scene_gt(root, "test", 0, gt)
+    write_scene_gt_info(root, "test", 0, {0: [0.05, 0.8], 1: [0.05], 2: [0.1], 3: [0.5, 0.02]})
+    ests = [
+        # im 0: the first takes A (1 mm; B would be 7 mm, a hit) and is dropped with A; the second is
+        # 17 mm from B: B is a miss — an estimate of a hidden instance is not handed to a visible one
+        est(0, 0, 1, 0.9, I3, z(701)),
+        est(0, 0, 1, 0.5, I3, z(725)),
+        est(0, 1, 1, 0.9, I3, z(560)),  # 60 mm: a miss at visib 0, not counted at 0.1
+        est(0, 2, 1, 0.9, I3, z(503)),  # hit
+        est(0, 3, 2, 0.9, I3, z(900, (200, 0, 0))),  # the hidden cylinder, exact
+    ]
+    csv = tmp_path / "visib.csv"
+    write_bop_results(csv, ests)
+    return {"root": root, "ests": ests, "csv": csv}
+
+
+def test_min_visib_excludes_instances(visib_dataset):
+    root, ests = visib_dataset["root"], visib_dataset["ests"]
+    s = evaluate_poses(root, "test", ests).summary  # default: every instance counts
+    assert (s["objects"]["1"]["n_gt"], s["objects"]["2"]["n_gt"]) == (5, 1)
+    assert s["objects"]["1"]["ad"] == pytest.approx(100 * 2 / 5, rel=1e-12)  # A (1 mm), im 2
+    assert s["objects"]["2"]["ad"] == 100.0
+
+    res = evaluate_poses(root, "test", ests, min_visib=0.1)
+    s = res.summary
+    assert list(s["objects"]) == ["1"]  # the cylinder has no instance left: not in the table or mean
+    b = s["objects"]["1"]
+    assert (b["n_gt"], b["n_gt_excluded"]) == (3, 2)  # B, im 2, im 3
+    assert b["ad"] == pytest.approx(100 / 3, rel=1e-12)  # im 2 only: B's estimate is 17 mm off
+    assert b["n_matched"] == 2  # B (by the second estimate, without threshold) and im 2
+    assert b["te_mm_mean"] == pytest.approx((17 + 3) / 2, abs=1e-9)
+    assert s["settings"]["n_gt_excluded"] == 3 and s["settings"]["n_est_dropped"] == 3
+    assert sorted((r.gt.im_id, r.gt.gt_id) for r in res.excluded) == [(0, 0), (1, 0), (3, 1)]
+    assert s["mean"]["n_gt"] == 3
+
+    # all instances of visib 0.8 and above: only B remains
+    s = evaluate_poses(root, "test", ests, min_visib=0.8).summary
+    assert (s["objects"]["1"]["n_gt"], s["objects"]["1"]["ad"]) == (1, 0.0)
+
+
+def test_min_visib_needs_scene_gt_info(visib_dataset, capsys):
+    root, csv = visib_dataset["root"], visib_dataset["csv"]
+    path = scene_dir(root, "test", 0) / "scene_gt_info.json"
+    write_scene_gt_info(root, "test", 0, {0: [0.05, 0.8], 1: [0.05], 2: [0.1], 3: [0.5]})
+    rc, err = _run_err(["--data", str(root), "--results", str(csv), "--min-visib", "0.1"], capsys)
+    assert rc == 2 and "scene_gt_info.json: image 3 has 1 entries, scene_gt.json has 2" in err
+    path.unlink()
+    rc, err = _run_err(["--data", str(root), "--results", str(csv), "--min-visib", "0.1"], capsys)
+    assert rc == 2 and "scene_gt_info.json: not found" in err
+    rc, err = _run_err(["--data", str(root), "--results", str(csv)], capsys)  # default: not read
+    assert rc == 0
+    rc, err = _run_err(["--data", str(root), "--results", str(csv), "--min-visib", "1.5"], capsys)
+    assert rc == 2 and "--min-visib" in err
+
+
+def _table_rows(out: str) -> dict[str, dict[str, str]]:
+    """The pose table of ``polar6d evaluate``'s output as {first cell: {column: cell}}."""
+    lines = out.splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith("object"))
+    header = re.split(r"\s{2,}", lines[i].strip())
+    rows = {}
+    for line in lines[i + 2 :]:
+        if not line.strip() or line.startswith("wrote"):
+            break
+        if set(line.strip()) == {"-"}:
+            continue
+        cells = re.split(r"\s{2,}", line.strip())
+        rows[cells[0]] = dict(zip(header, cells))
+    return rows
+
+
+def test_cli_table_columns_and_min_visib(dataset, visib_dataset, tmp_path, capsys):
+    rc = main(["evaluate", "--data", str(dataset["root"]), "--results", str(dataset["csv"]), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    rows = _table_rows(out)
+    box = rows["box (1)"]
+    assert box["gt-t ADD(-S)<0.1d"] == "71.4" and box["ADD(-S)<0.1d"] == "28.6"
+    assert box["te med"] == "10.00" and box["re med"] == "0.00"
+    assert rows["mean"]["gt-t ADD(-S)<0.1d"] == f"{(500 / 7 + 200) / 3:.1f}"
+
+    out_json = tmp_path / "v.json"
+    root, csv = visib_dataset["root"], visib_dataset["csv"]
+    args = ["evaluate", "--data", str(root), "--results", str(csv), "--min-visib", "0.1"]
+    rc = main(args + ["--json", str(out_json), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "visib_fract >= 0.1 (3 excluded)" in out
+    rows = _table_rows(out)
+    assert set(rows) == {"box (1)", "mean"} and rows["box (1)"]["n_gt"] == "3"
+    doc = json.loads(out_json.read_text())
+    assert doc["objects"]["1"]["n_gt"] == 3 and doc["objects"]["1"]["n_gt_excluded"] == 2
+    assert doc["objects"]["1"]["ad_gt_t"] == pytest.approx(200 / 3, rel=1e-12)
+    assert doc["settings"]["min_visib"] == 0.1
 
 
 def test_symmetric_override(dataset):
