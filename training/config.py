@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 MODALITIES = ("rgb", "polrgb", "polrgb+phyn")
-BACKBONES = ("resnet18", "resnet34")
+BACKBONES = ("resnet18", "resnet34", "efficientnet_lite0")
 MASK_LOSSES = ("bce", "l1")
 
 
@@ -28,11 +28,12 @@ class ConfigError(ValueError):
 @dataclass
 class ModelConfig:
     backbone: str = "resnet34"
-    """torchvision ResNet used by each encoder (resnet18 | resnet34); built with weights=None."""
+    """encoder: resnet18 | resnet34 (torchvision, weights=None) | efficientnet_lite0 (no SE, ReLU6)."""
     stages: int = 4
-    """how many ResNet stages (layer1..layerN) each encoder keeps; fewer = smaller, faster model."""
+    """how many encoder stages (strides 4..32; ResNet layer1..layerN) each keeps; fewer = smaller, faster."""
     pretrained_path: str | None = None
-    """optional local ResNet state_dict (.pth) to initialise the encoders from; nothing is downloaded."""
+    """optional local state_dict (.pth) of the backbone to initialise the encoders from; auto
+    (efficientnet_lite0 only) = the ImageNet weights of the extra polar6d[pretrained]; no download."""
     input_size: int = 256
     """side of the square input crop in pixels (must be divisible by 2**(stages+1))."""
     output_size: int = 64
@@ -142,6 +143,11 @@ class PretrainConfig:
         _check(m.backbone in BACKBONES, "model.backbone", f"must be one of {BACKBONES}, got {m.backbone!r}")
         _check(1 <= m.stages <= 4, "model.stages", f"must be 1..4, got {m.stages}")
         _check(m.norm in ("batch", "group"), "model.norm", f"must be batch or group, got {m.norm!r}")
+        _check(
+            m.pretrained_path != "auto" or m.backbone == "efficientnet_lite0",
+            "model.pretrained_path",
+            f"auto needs model.backbone=efficientnet_lite0 (got {m.backbone}); give a file for a ResNet",
+        )
         div = 2 ** (m.stages + 1)
         _check(
             m.input_size >= 8 and m.input_size % div == 0,

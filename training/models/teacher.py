@@ -1,4 +1,5 @@
-"""PPP-Net teacher: polarimetric fusion stem, one or two ResNet encoders, a skip decoder and Patch-PnP.
+"""PPP-Net teacher: polarimetric fusion stem, one or two encoders (ResNet or EfficientNet-Lite0), a skip
+decoder and Patch-PnP.
 
     pol (4 x RGB) --shared 3x3--> concat --1x1--> (+ AoLP, DoLP) --3x3--> ResNet A --+
     priors (3 x normal + valid) --shared 3x3--> concat --1x1--> ResNet B ----------------+ (only polrgb+phyn)
@@ -11,6 +12,7 @@ For ``rgb`` the encoder sees S0 only (no fusion stem); the second encoder exists
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -114,6 +116,16 @@ class ResNetEncoder(nn.Module):
         return sorted(set(own) - set(mapped))
 
 
+def make_encoder(cfg: ModelConfig, cin: int) -> nn.Module:
+    """The encoder ``cfg.backbone`` names, taking ``cin`` channels; both kinds return the feature list
+    at strides 4..32 (``stages`` levels) and expose ``channels`` and ``load_backbone``."""
+    if cfg.backbone == "efficientnet_lite0":
+        from .efficientnet import EfficientNetLite0Encoder
+
+        return EfficientNetLite0Encoder(cfg.stages, cin, cfg.norm)
+    return ResNetEncoder(cfg.backbone, cfg.stages, cin, cfg.norm)
+
+
 class PPPNet(nn.Module):
     """The supervised teacher. See the module docstring for the data flow.
 
@@ -134,12 +146,12 @@ class PPPNet(nn.Module):
         else:
             self.pol_stem = PolStem(cfg.stem_channels, f, cfg.norm)
             cin = f
-        self.encoder = ResNetEncoder(cfg.backbone, cfg.stages, cin, cfg.norm)
+        self.encoder = make_encoder(cfg, cin)
         chans = list(self.encoder.channels)
         if cfg.modality == "polrgb+phyn":
             # each prior normal gets the validity mask as a 4th channel: priors are undefined off-object
             self.prior_stem = SharedBranchStem(3, 4, cfg.stem_channels, f, cfg.norm)
-            self.prior_encoder = ResNetEncoder(cfg.backbone, cfg.stages, f, cfg.norm)
+            self.prior_encoder = make_encoder(cfg, f)
             chans = [2 * c for c in chans]
         else:
             self.prior_stem = None
@@ -149,9 +161,14 @@ class PPPNet(nn.Module):
         pnp_in = 3 + 2 + (3 if cfg.use_normals else 0)
         self.pnp = PatchPnP(pnp_in, cfg.output_size, cfg.pnp_channels, tuple(cfg.pnp_fc), cfg.num_classes)
         if cfg.pretrained_path:
+            path = cfg.pretrained_path
+            if path == "auto":  # the installed extra's file, never a download
+                from .efficientnet import lite0_weights_path
+
+                path = lite0_weights_path()
             for enc in (self.encoder, self.prior_encoder):
                 if enc is not None:
-                    enc.load_backbone(cfg.pretrained_path)
+                    enc.load_backbone(path)
 
     def forward(
         self,
@@ -178,8 +195,13 @@ class PPPNet(nn.Module):
         return out
 
 
-def build_model(cfg: ModelConfig, seed: int = 0) -> PPPNet:
-    """Build with a seeded init that does not touch the caller's global RNG state."""
+def build_model(cfg: ModelConfig, seed: int = 0, load_pretrained: bool = True) -> PPPNet:
+    """Build with a seeded init that does not touch the caller's global RNG state.
+
+    ``load_pretrained=False`` skips ``cfg.pretrained_path`` (for a model whose weights come from a
+    checkpoint next: the file, or the extra behind ``auto``, need not exist there)."""
+    if not load_pretrained and cfg.pretrained_path:
+        cfg = dataclasses.replace(cfg, pretrained_path=None)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return PPPNet(cfg)
