@@ -924,6 +924,48 @@ def camera_intrinsics(c: CameraConfig) -> tuple[np.ndarray, int, int]:
 # ---------------------------------------------------------------------------------- public API
 
 
+def read_yaml(path: str | Path) -> Any:
+    """Parse a YAML file (safe types only; a repeated key is an error, not a silent overwrite).
+
+    Every problem is a one-line ``ConfigError``: ``FILE: config file not found``, ``FILE: not a
+    UTF-8 text file``, or ``FILE:LINE:COL: not valid YAML: ...`` (1-based, from PyYAML's mark).
+    """
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):
+            seen: set = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, str | int | float | bool) and key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key!r}", key_node.start_mark
+                    )
+                seen.add(key)
+            return super().construct_mapping(node, deep=deep)
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not a UTF-8 text file (byte {e.start})") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read the config ({e.strerror or e})") from None
+    try:
+        return yaml.load(text, Loader=UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        what = e.problem or e.context or "syntax error"
+        if e.problem and e.context:
+            what += f" ({e.context})"
+        loc = f"{p}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(p)
+        raise ConfigError(f"{loc}: not valid YAML: {what}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML: {' '.join(str(e).split())}") from None
+
+
 def load_config(source: str | Path | Mapping, base_dir: str | Path | None = None) -> SceneConfig:
     """A YAML file (``yaml.safe_load``) or a dict -> validated ``SceneConfig``.
 
@@ -931,24 +973,19 @@ def load_config(source: str | Path | Mapping, base_dir: str | Path | None = None
     for dicts). Raises ``ConfigError`` (message starts with the key path) for any problem, and for
     a missing / unreadable config file.
     """
-    import yaml
-
     if isinstance(source, Mapping):
         data = copy.deepcopy(dict(source))
         base = Path(base_dir) if base_dir is not None else Path.cwd()
+        where = "<root>"
     else:
         p = Path(source)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            data = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p}: not valid YAML ({e})") from None
+        data = read_yaml(p)
         base = Path(base_dir) if base_dir is not None else p.parent
         if data is None:
             raise ConfigError(f"{p}: empty config")
+        where = str(p)
     if not isinstance(data, Mapping):
-        raise ConfigError(f"<root>: expected a mapping at the top level, got {_tname(data)}")
+        raise ConfigError(f"{where}: expected a mapping at the top level, got {_tname(data)}")
 
     def raw_keys(path: str) -> set:
         node: Any = data
