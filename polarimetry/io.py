@@ -7,9 +7,14 @@ the file (and the channel) for missing, truncated or corrupt files.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import functools
 import os
+import sys
 import tempfile
-from collections.abc import Callable, Iterable, Mapping
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 
 import cv2
@@ -41,6 +46,67 @@ class ExrError(ValueError):
 
 class PngError(ValueError):
     """A PNG file is missing, truncated or not a decodable image."""
+
+
+class _Captured:
+    text = ""
+
+
+_NATIVE_LOCK = threading.Lock()
+
+
+def _write_fd(fd: int, text: str) -> None:
+    with contextlib.suppress(OSError):
+        os.write(fd, text.encode(errors="replace"))
+
+
+@contextlib.contextmanager
+def _native_output_captured() -> Iterator[_Captured]:
+    """Point file descriptors 1 and 2 at an anonymous file while the block runs; ``.text`` after it.
+
+    OpenEXR's C/C++ code prints its diagnostics straight to fd 1 and fd 2 (not through Python), so
+    a corrupt file would put several library lines before polar6d's own one-line error. The lock
+    keeps two threads from swapping the descriptors under each other. Where the descriptors cannot
+    be duplicated (closed stdio), the block runs uncaptured.
+    """
+    out = _Captured()
+    with _NATIVE_LOCK:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        try:
+            saved = (os.dup(1), os.dup(2))
+        except OSError:
+            yield out
+            return
+        buf = tempfile.TemporaryFile()  # unlinked at once: nothing is left in $TMPDIR
+        try:
+            os.dup2(buf.fileno(), 1)
+            os.dup2(buf.fileno(), 2)
+            yield out
+        finally:
+            _flush_c_stdio()  # C stdio buffers must drain into the capture, not into the real fd later
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            buf.seek(0)
+            out.text = buf.read().decode(errors="replace")
+            buf.close()
+
+
+@functools.cache
+def _libc():
+    try:
+        return ctypes.CDLL(None)
+    except OSError:  # no C library handle for the process (not Linux / macOS)
+        return None
+
+
+def _flush_c_stdio() -> None:
+    libc = _libc()
+    if libc is not None:
+        libc.fflush(None)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None], suffix: str | None = None) -> None:
@@ -117,11 +183,21 @@ def read_exr(path: str | os.PathLike, channels: Iterable[str] | None = None) -> 
     path = Path(path)
     if not path.is_file():
         raise ExrError(f"{path}: no such EXR file")
-    try:
-        with OpenEXR.File(str(path), separate_channels=True) as f:
-            found = {name: c.pixels for name, c in f.channels().items()}
-    except (RuntimeError, ValueError, OSError, TypeError) as e:
-        raise ExrError(f"{path}: not a readable EXR (truncated or corrupt?): {e}") from e
+    with _native_output_captured() as native:
+        try:
+            with OpenEXR.File(str(path), separate_channels=True) as f:
+                found = {name: c.pixels for name, c in f.channels().items()}
+            failure = None
+        except (RuntimeError, ValueError, OSError, TypeError) as e:
+            failure = e
+    if failure is not None:
+        # OpenEXR's own lines ("FILE: (EXR_ERR_...) why") say more than the Python exception
+        prefix = f"{path}: "
+        ours = [ln[len(prefix) :] for ln in native.text.splitlines() if ln.startswith(prefix)]
+        why = ours[-1] if ours else str(failure)
+        raise ExrError(f"{path}: not a readable EXR (truncated or corrupt?): {why}") from failure
+    if native.text:
+        _write_fd(2, native.text)  # a successful read's warnings are the user's to see
     if not found:
         raise ExrError(f"{path}: EXR has no channels")
     wanted = list(found) if channels is None else list(channels)
