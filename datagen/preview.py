@@ -11,7 +11,11 @@ incoherent light is a valid Stokes vector), which is what the priors see at thei
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -122,11 +126,31 @@ def write_previews(
     if max_frames is not None:
         frames = frames[:max_frames]
     out = Path(out) if out is not None else Path(root) / PREVIEW_DIR
-    paths = []
-    for sp, s, i in tqdm(frames, desc="preview", unit="frame", disable=not progress):
-        p = out / f"{sp}_{s:06d}_{i:06d}.png"
-        write_png(p, frame_sheet(reader, sp, s, i))
-        paths.append(p)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a folder (--out)")
+    # all or nothing: sheets go to a hidden folder inside ``out`` and move into place only when every
+    # frame succeeded, so a corrupt frame leaves neither new PNGs nor a new empty folder behind
+    created = [d for d in (out, *out.parents) if not d.exists()]
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".preview.", dir=out))
+    done = False
+    try:
+        staged = []
+        for sp, s, i in tqdm(frames, desc="preview", unit="frame", disable=not progress):
+            p = stage / f"{sp}_{s:06d}_{i:06d}.png"
+            write_png(p, frame_sheet(reader, sp, s, i))
+            staged.append(p)
+        paths = []
+        for p in staged:
+            os.replace(p, out / p.name)
+            paths.append(out / p.name)
+        done = True
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+        if not done:
+            for d in created:  # innermost first; only folders this call made, and only if empty
+                with contextlib.suppress(OSError):
+                    d.rmdir()
     return paths
 
 
@@ -145,8 +169,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--max: expected an integer >= 1, got {args.max_frames}")
     try:
         paths = write_previews(args.dataset, args.split, args.out, args.max_frames, not args.no_progress)
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except (OSError, ValueError) as e:  # missing / unreadable files, a file in the way of --out
         raise UserError(str(e)) from e
+    except KeyError as e:  # str(KeyError) is the repr of its argument: quoted
+        raise UserError(str(e.args[0]) if e.args else repr(e)) from e
     if not paths:
         raise UserError(f"{args.dataset}: no frames to preview")
     print(f"{len(paths)} preview(s) in {paths[0].parent}")
