@@ -66,11 +66,28 @@ def _parse_floats(field: str, name: str, count: int) -> np.ndarray:
         raise ValueError(f"{name} has a non-numeric value in {field.strip()!r}") from None
 
 
+# a CSV rounded to ~4 significant digits still passes; a reflection or a scaled matrix does not
+ROTATION_TOL = 1e-3
+
+
+def _check_rotation(R: np.ndarray) -> None:
+    """Raise ValueError unless |det R - 1| <= ROTATION_TOL and max|R^T R - I| <= ROTATION_TOL.
+
+    ADD and ADD-S of a reflection or a scaled matrix are numbers without meaning, so such a file is
+    refused rather than scored.
+    """
+    det = float(np.linalg.det(R))
+    ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if abs(det - 1.0) > ROTATION_TOL or ortho > ROTATION_TOL:
+        extra = f", max|R^T R - I| {ortho:.3g}" if ortho > ROTATION_TOL else ""
+        raise ValueError(f"R is not a rotation (det {det:.4g}{extra})")
+
+
 def parse_bop_line(line: str) -> PoseEstimate:
     """Parse one data line of a BOP CSV (raises ValueError saying which field is wrong).
 
     NaN / inf in R or t are accepted (a failed estimate: scored as a miss); a NaN score is not
-    (estimates are ranked by score).
+    (estimates are ranked by score). A finite R must be a rotation (``_check_rotation``).
     """
     fields = line.rstrip("\r\n").split(",")
     if len(fields) != 7:
@@ -82,6 +99,8 @@ def parse_bop_line(line: str) -> PoseEstimate:
     if math.isnan(score):
         raise ValueError("score is NaN (estimates are ranked by score)")
     R = _parse_floats(fields[4], "R", 9).reshape(3, 3)
+    if np.all(np.isfinite(R)):
+        _check_rotation(R)
     t = _parse_floats(fields[5], "t", 3)
     time = float(_parse_floats(fields[6], "time", 1)[0]) if fields[6].strip() else -1.0
     return PoseEstimate(scene_id, im_id, obj_id, score, R, t, time)

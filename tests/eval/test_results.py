@@ -24,6 +24,7 @@ def _estimates(rng, n=5):
     out = []
     for k in range(n):
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        q *= np.sign(np.linalg.det(q))  # a rotation, not a reflection (the reader refuses those)
         out.append(
             PoseEstimate(k % 2, 10 + k, 1 + k % 3, float(rng.uniform()), q, rng.normal(size=3) * 300, 0.25)
         )
