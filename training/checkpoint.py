@@ -10,6 +10,7 @@ half-written checkpoint.
 from __future__ import annotations
 
 import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -52,10 +53,19 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
+    # torch.save writes a zip archive; anything else (empty, truncated: the central directory is at the
+    # end, random bytes, another format) is refused before torch tries it as a legacy pickle
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(
+            f"{path}: not a polar6d checkpoint "
+            "(not a torch zip archive: empty, truncated, corrupt or another format)"
+        )
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
-        raise CheckpointError(f"{path}: corrupt or unreadable checkpoint ({type(e).__name__}: {e})") from e
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: not a polar6d checkpoint ({_weights_only_reason(e)})") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: not a polar6d checkpoint ({_first_line(e)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(
@@ -65,6 +75,32 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         if key not in state:
             raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
     return state
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def _first_line(e: BaseException, limit: int = 160) -> str:
+    """``Type: first line`` of an exception, without terminal colour codes, at most ``limit`` chars."""
+    text = _ANSI.sub("", str(e)).strip()
+    line = text.splitlines()[0].strip() if text else ""
+    line = f"{type(e).__name__}: {line}" if line else type(e).__name__
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+def _weights_only_reason(e: pickle.UnpicklingError) -> str:
+    """A short reason for torch's weights-only refusal, without its advice to load with
+    weights_only=False: that advice would run whatever code a malicious file carries."""
+    text = _ANSI.sub("", str(e))
+    glob = re.search(r"GLOBAL ([\w.]+)", text)
+    if glob:
+        return f"it pickles the Python object {glob.group(1)}, which could run code; refused unloaded"
+    why = re.search(r"WeightsUnpickler error:\s*(.+)", text)
+    if why:
+        return f"not a weights-only pickle: {why.group(1).strip()}"
+    if "Weights only load failed" in text:
+        return "not a weights-only pickle"
+    return _first_line(e)
 
 
 def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:
