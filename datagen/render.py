@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 
@@ -31,6 +32,7 @@ import numpy as np
 from polarimetry import aolp, dolp, inverse_model, ray_frames
 from polarimetry.spectral import DEFAULT_CAMERA, stokes_srgb_to_camera
 
+from .fpmode import flush_subnormals
 from .mitsuba_scene import INSTANCE_KEY, check_camera, require_variant, scene_dict
 from .spec import FrameRender, FrameSpec
 
@@ -43,27 +45,27 @@ OPAQUE_KINDS = {"conductor", "roughconductor", "pplastic"}
 CONDUCTOR_KINDS = {"conductor", "roughconductor"}
 
 
-class _Threads:
-    """Set Dr.Jit's LLVM worker count for a block and restore it afterwards."""
+@contextmanager
+def _render_mode(threads: int | None):
+    """Dr.Jit's LLVM worker count for a block (None: leave as is) and the thread mode of its workers.
 
-    def __init__(self, n: int | None):
-        self.n, self.prev = n, None
+    Subnormals are flushed in the calling thread too (``datagen.fpmode``): with one worker Dr.Jit runs
+    kernels here, with more on its pool, so without this the bytes depended on the thread count.
+    """
+    import drjit as dr
 
-    def __enter__(self):
-        import drjit as dr
-
-        if self.n is not None:
-            if int(self.n) < 1:
-                raise ValueError(f"threads: must be >= 1, got {self.n}")
-            self.prev = dr.thread_count()
-            dr.set_thread_count(int(self.n))
-        return self
-
-    def __exit__(self, *exc):
-        import drjit as dr
-
-        if self.prev is not None:
-            dr.set_thread_count(self.prev)
+    prev = None
+    if threads is not None:
+        if int(threads) < 1:
+            raise ValueError(f"threads: must be >= 1, got {threads}")
+        prev = dr.thread_count()
+        dr.set_thread_count(int(threads))
+    try:
+        with flush_subnormals():
+            yield
+    finally:
+        if prev is not None:
+            dr.set_thread_count(prev)
 
 
 def _load(spec: FrameSpec):
@@ -301,7 +303,7 @@ def render_frame(spec: FrameSpec, threads: int | None = None, camera: str = DEFA
     Returns:
         FrameRender; ``extras`` holds ``timing_s`` {load, render, gt}, ``gt_layers``, ``colour_space``.
     """
-    with _Threads(threads):
+    with _render_mode(threads):
         t0 = time.perf_counter()
         scene = _load(spec)
         t1 = time.perf_counter()
@@ -334,7 +336,7 @@ def render_stokes_only(spec: FrameSpec, threads: int | None = None) -> np.ndarra
     """
     import mitsuba as mi
 
-    with _Threads(threads):
+    with _render_mode(threads):
         scene = _load(spec)
         return np.array(
             mi.render(scene, spp=int(spec.render.spp), seed=int(spec.render.seed)), dtype=np.float32

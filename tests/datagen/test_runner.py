@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -165,3 +166,58 @@ def test_default_parallelism():
     assert default_parallelism(100, cpus=2) == (2, 1)
     assert default_parallelism(1, cpus=2) == (1, 2)
     assert default_parallelism(10, cpus=1) == (1, 1)
+
+
+DEMO = Path(__file__).resolve().parents[2] / "scenes" / "demo.yaml"
+
+
+@pytest.mark.slow
+def test_demo_bytes_independent_of_workers_and_executor(tmp_path):
+    """The demo scene (glossy S3 values near 1e-38 once differed in their last bits between 1 and 2
+    workers: Dr.Jit's pool flushes subnormals, the calling thread did not)."""
+    runs = {
+        "1 worker x 2 threads": dict(workers=1, render_threads=2),
+        "2 workers x 1 thread": dict(workers=2, render_threads=1),
+    }
+    try:
+        import ray  # noqa: F401
+
+        runs["ray, 2 tasks x 1 thread"] = dict(workers=2, render_threads=1, executor="ray")
+    except ImportError:
+        pass
+    hashes = {}
+    for i, (name, kw) in enumerate(runs.items()):
+        res = generate(DEMO, tmp_path / f"ds{i}", frames=3, seed=7, progress=False, **kw)
+        assert res.n_rendered == 3 and res.n_failed == 0, name
+        hashes[name] = tree_hashes(tmp_path / f"ds{i}")
+    first = next(iter(hashes.values()))
+    for name, h in hashes.items():
+        assert h == first, f"{name}: {sorted(k for k in first if h.get(k) != first[k])}"
+
+
+def test_flush_subnormals_matches_drjit_pool():
+    """One Dr.Jit thread computes on the caller: inside flush_subnormals it flushes like the pool does."""
+    import drjit as dr
+    import numpy as np
+    from drjit.llvm import Float
+
+    from datagen.fpmode import flush_subnormals, subnormals_flushed
+
+    if subnormals_flushed() is None:
+        pytest.skip("floating-point mode not readable on this platform")
+    prev = dr.thread_count()
+    try:
+        x = np.full(4096, 1e-38, np.float32)
+        dr.set_thread_count(2)
+        pool = np.array(Float(x) * Float(0.01))
+        dr.set_thread_count(1)
+        caller = np.array(Float(x) * Float(0.01))
+        assert subnormals_flushed() is False
+        with flush_subnormals():
+            assert subnormals_flushed() is True
+            flushed = np.array(Float(x) * Float(0.01))
+        assert subnormals_flushed() is False  # restored
+    finally:
+        dr.set_thread_count(prev)
+    assert np.all(pool == 0) and np.all(flushed == 0)
+    assert np.all(caller > 0)  # the mismatch the context manager removes
