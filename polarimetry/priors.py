@@ -42,7 +42,8 @@ def normal_priors(
     ambiguity. Where the DoLP exceeds what diffuse reflection allows, theta_d is clamped to 90 deg.
 
     Args:
-        S: Stokes image with (S0, S1, S2[, S3]) on ``axis``; the last two remaining dims are (H, W).
+        S: Stokes image with (S0, S1, S2[, S3]) on ``axis``; with K the last two remaining dims are
+            (H, W); without K any remaining dims (a flat (3, N) array of pixels, a single pixel (3,)).
         eta: real refractive index (> 1): scalar, or broadcastable against (..., H, W).
         K: intrinsics (3, 3) or (..., 3, 3) of this image (pixel centres at integer coordinates);
             None for the orthographic approximation (every ray along +z).
@@ -54,16 +55,17 @@ def normal_priors(
 
     Shape:
         S (..., 3, ..., H, W) -> each normal (..., H, W, 3); valid (..., H, W).
+        Without K: S (..., 3, ...) -> each normal (..., ..., 3), e.g. (3, N) -> (N, 3).
     """
     as_np = not is_torch(S, eta, K)
     St, e = to_torch(S, eta)
     check_eta(e)
     ax = _component_axis(St, axis, (3, 4), "S")
     St = St.movedim(ax, 0)
-    if St.ndim < 3:
-        raise ValueError(f"S: expected an image (component axis + H, W), got shape {tuple(St.shape)}")
     Kt = None
-    if K is not None:
+    if K is not None:  # per-pixel rays need the pixel grid; without K any layout of pixels works
+        if St.ndim < 3:
+            raise ValueError(f"S: with K, expected an image (component axis + H, W), got {tuple(St.shape)}")
         (Kt,) = to_torch(K)
         if Kt.shape[-2:] != (3, 3):
             raise ValueError(f"K: expected (..., 3, 3), got shape {tuple(Kt.shape)}")
@@ -74,9 +76,10 @@ def normal_priors(
 def priors_from_stokes(St: torch.Tensor, e: torch.Tensor, Kt: torch.Tensor | None, eps: float):
     """Torch core of ``normal_priors`` (no argument checks): S (3+, ..., H, W) with components first.
 
-    Returns (n_d, n_s1, n_s2, valid), normals (..., H, W, 3), valid (..., H, W).
+    Returns (n_d, n_s1, n_s2, valid), normals (..., H, W, 3), valid (..., H, W). Without K the
+    trailing dims need not be (H, W): S (3+, ...) -> normals (..., 3).
     """
-    H, W = St.shape[-2:]
+    H, W = St.shape[-2:] if Kt is not None else (0, 0)
     rho, ok = dolp(St, 0, eps, return_valid=True)
     # azimuth as (cos, sin) and zeniths as (sin, cos): algebraic, no trigonometry on the hot path
     cos_phi, sin_phi = aolp_cos_sin(torch.where(ok, St[1], 0 * St[1]), torch.where(ok, St[2], 0 * St[2]))
@@ -127,16 +130,18 @@ def inverse_model(
         InverseModel(rho_d, rho_s, aolp_d, aolp_s) [, valid].
 
     Shape:
-        normals (..., H, W, 3) -> each field (..., H, W).
+        normals (..., H, W, 3) -> each field (..., H, W). Without K any leading dims: (N, 3) -> (N,).
     """
     as_np = not is_torch(normals, eta, K)
     n, e = to_torch(normals, eta)
     check_eta(e)
-    if n.ndim < 3 or n.shape[-1] != 3:
-        raise ValueError(f"normals: expected (..., H, W, 3), got shape {tuple(n.shape)}")
-    H, W = n.shape[-3], n.shape[-2]
-    Kt = None
-    if K is not None:
+    if n.ndim < 1 or n.shape[-1] != 3:
+        raise ValueError(f"normals: expected (..., 3) channels-last, got shape {tuple(n.shape)}")
+    H, W, Kt = 0, 0, None
+    if K is not None:  # per-pixel rays need the pixel grid; without K any layout of pixels works
+        if n.ndim < 3:
+            raise ValueError(f"normals: with K, expected (..., H, W, 3), got shape {tuple(n.shape)}")
+        H, W = n.shape[-3], n.shape[-2]
         (Kt,) = to_torch(K)
     fr = frames_for(Kt, H, W, n.dtype, n.device)
     norm2 = (n * n).sum(-1, keepdim=True)

@@ -198,6 +198,34 @@ def test_normal_priors_gradcheck_and_batched_inputs():
     assert torch.autograd.gradcheck(lambda s: pol.normal_priors(s, 1.5), (S_small,))
 
 
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_flat_pixel_arrays_without_K(backend):
+    """Without K the pixel layout is free: (3, N) Stokes and (N, 3) normals give the image results."""
+    rng = np.random.default_rng(5)
+    S_img = synth_stokes(rng.uniform(0.02, 0.35, (3, 4)), rng.uniform(0.0, np.pi, (3, 4)))  # (3, 3, 4)
+    as_in = (lambda a: torch.tensor(a)) if backend == "torch" else (lambda a: a)
+    img = pol.normal_priors(as_in(S_img), 1.5, return_valid=True)
+    flat = pol.normal_priors(as_in(S_img.reshape(3, -1)), 1.5, return_valid=True)
+    one = pol.normal_priors(as_in(S_img[:, 2, 1]), 1.5, return_valid=True)
+    for a, b, c in zip(img, flat, one, strict=True):
+        a, b, c = np.asarray(a), np.asarray(b), np.asarray(c)
+        np.testing.assert_array_equal(a.reshape(b.shape), b)
+        np.testing.assert_array_equal(a[2, 1], c)
+    n_img = np.asarray(img[0])
+    inv_img = pol.inverse_model(as_in(n_img), 1.5)
+    inv_flat = pol.inverse_model(as_in(n_img.reshape(-1, 3)), 1.5)
+    inv_one = pol.inverse_model(as_in(n_img[2, 1]), 1.5)
+    for a, b, c in zip(inv_img, inv_flat, inv_one, strict=True):
+        np.testing.assert_array_equal(np.asarray(a).reshape(-1), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a)[2, 1], np.asarray(c))
+    # with K the pixel grid is needed, and a flat array says so
+    K = wide_K(4, 3, 60)
+    with pytest.raises(ValueError, match="with K"):
+        pol.normal_priors(as_in(S_img.reshape(3, -1)), 1.5, K=K)
+    with pytest.raises(ValueError, match="with K"):
+        pol.inverse_model(as_in(n_img.reshape(-1, 3)), 1.5, K=K)
+
+
 def test_priors_bad_input_and_invalid_mask():
     with pytest.raises(ValueError, match="eta"):
         pol.normal_priors(np.ones((3, 4, 4)), 1.0)
