@@ -1,13 +1,17 @@
-# Training set for the cpu-small teacher (issue: supervised pretraining on 2 cores): all six objects in
-# every frame, 12 train scenes x 16 frames + 3 held-out test scenes x 8 frames = 216 frames at
-# 320x256, 32 spp. Scenes differ in layout, materials and lighting; within a scene only the camera
-# (and the environment's yaw) changes. Held-out test scenes share no layout with the training ones.
+# Training set of the `make teacher-cpu` protocol (cpu-small teacher on 2 CPU cores): all six objects
+# in every frame, many layouts with few views each so that the teacher sees object arrangements,
+# materials and lighting it has not memorised:
+#   train 200 scenes x 2 frames, val 20 x 2 (picks checkpoints/best.pt), test 45 x 3 = 575 frames
+#   at 320x256, 32 spp; the test split holds >= 100 instances with visib_fract >= 0.1 per object.
+# Scenes differ in layout, materials and lighting; within a scene only the camera (and the
+# environment's yaw) changes. Splits share no layout. Measured cost: see README ("Teacher protocol").
 dataset:
   name: polar6d-teacher-cpu
   seed: 7
   splits:
-    train: {scenes: 12, frames_per_scene: 16}
-    test: {scenes: 3, frames_per_scene: 8}
+    train: {scenes: 200, frames_per_scene: 2}
+    val: {scenes: 20, frames_per_scene: 2}
+    test: {scenes: 45, frames_per_scene: 3}
 
 objects:
   - {name: cup, obj_id: 1}
