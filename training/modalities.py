@@ -7,6 +7,8 @@ enters: the inputs of a test crop are what a camera and a detector give.
 
 Normalisation: one gain per sample (1 / the mean grey S0 over the crop's lit pixels) on all Stokes
 components, so all four polariser images scale together and AoLP, DoLP and the priors are unchanged.
+It makes the inputs independent of exposure, and so undoes any global brightness gain exactly: the
+training augmentation (``training.augment``) uses only changes that survive it.
 """
 
 from __future__ import annotations
