@@ -12,8 +12,21 @@ from pathlib import Path
 
 from .config import PRESETS, ConfigError, LossConfig, ModelConfig, OptimConfig, TrainConfig, field_help
 
+
+def _obj_ids(text: str) -> list[int]:
+    """``--objects 1,3`` -> [1, 3]; anything else is a usage error naming the flag."""
+    try:
+        ids = [int(x) for x in text.split(",")]
+    except ValueError:
+        ids = []
+    if not ids:
+        raise argparse.ArgumentTypeError(f"expected comma-separated obj_ids such as 1,3, got {text!r}")
+    return ids
+
+
 # flag -> (config key, type); help texts come from the config field docstrings
 _FLAGS = {
+    "--objects": ("train.objects", _obj_ids),
     "--modality": ("model.modality", str),
     "--max-steps": ("train.max_steps", int),
     "--epochs": ("train.epochs", int),
@@ -47,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         kw = {"choices": ["cpu", "cuda", "auto"]} if flag == "--device" else {}
         if flag == "--modality":
             kw = {"choices": ["rgb", "polrgb", "polrgb+phyn"]}
+        if flag == "--objects":
+            kw = {"metavar": "ID[,ID]"}
         p.add_argument(flag, type=typ, default=None, help=_help(key), **kw)
     p.add_argument(
         "--no-normals", action="store_true", help="switch the normals off: " + _help("model.use_normals")

@@ -126,6 +126,8 @@ class TrainConfig:
     """torch CPU threads (0 = leave torch's default)."""
     augment: bool = True
     """colour + DZI augmentation on the training split."""
+    objects: tuple[int, ...] | None = None
+    """obj_ids to train on (null = every object of the dataset's models_info); one class per object."""
 
 
 @dataclass
@@ -175,6 +177,16 @@ class PretrainConfig:
         _check(t.max_steps is None or t.max_steps >= 1, "train.max_steps", "must be >= 1")
         _check(t.workers >= 0, "train.workers", "must be >= 0")
         _check(t.device in ("cpu", "cuda", "auto"), "train.device", "must be cpu, cuda or auto")
+        _check(
+            t.objects is None
+            or isinstance(t.objects, list | tuple)
+            and len(t.objects) > 0
+            and all(isinstance(o, int) and not isinstance(o, bool) for o in t.objects),
+            "train.objects",
+            f"must be null or a non-empty list of obj_ids, got {t.objects!r}",
+        )
+        if t.objects is not None:
+            t.objects = tuple(sorted(set(t.objects)))
         for k, v in dataclasses.asdict(self.loss).items():
             if k.startswith("w_"):
                 _check(v >= 0, f"loss.{k}", "must be >= 0")
@@ -225,6 +237,15 @@ def _cpu_small() -> PretrainConfig:
     )
 
 
+def _cpu_roi96() -> PretrainConfig:
+    # cpu-small at a 96 px ROI (24 x 24 outputs): a thin object (fork, knife) covers ~11 output pixels
+    # of cpu-small's 16 x 16 and 2.25x as many here; ~2.25x the network cost per crop
+    cfg = _cpu_small()
+    cfg.preset = "cpu-roi96"
+    cfg.model.input_size, cfg.model.output_size = 96, 24
+    return cfg
+
+
 def _paper() -> PretrainConfig:
     # PPP-Net: ResNet-34 x2, 256 -> 64, batch 8, Adam 2e-4, 200 epochs, lr x0.5 at 50/100/150 epochs.
     return PretrainConfig(
@@ -258,7 +279,7 @@ def _tiny() -> PretrainConfig:
     )
 
 
-PRESETS = {"cpu-small": _cpu_small, "paper": _paper, "tiny": _tiny}
+PRESETS = {"cpu-small": _cpu_small, "cpu-roi96": _cpu_roi96, "paper": _paper, "tiny": _tiny}
 
 
 def resolve(preset: str, overrides: dict[str, Any] | None = None) -> PretrainConfig:

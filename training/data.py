@@ -12,10 +12,17 @@ Per sample (R = input_res, O = output_res), numpy:
     K, K_crop (3, 3) (K_crop at input res), roi_center_px (2,), roi_size_px (),
     coords2d (2, O, O), mask_visib (1, O, O), nocs (3, O, O), normals (3, O, O) (both 0 outside
     this instance's visible mask), R_cam_obj (3, 3), t_cam_obj_m (3,), rot6d_allo (6,),
-    site (3,) (at output res O), model_points_m (P, 3), extent_m (3,), sym_R (S_max, 3, 3)
-    (identity first, padded with identities), sym_count (), obj_id, obj_index, scene_id, im_id,
-    gt_id (-1 without a matched GT), has_gt (bool), score () (detector score, 1 for GT boxes).
+    site (3,) (``training.pose.site_encode``: dimensionless), model_points_m (P, 3), extent_m (3,),
+    diameter_m (), sym_R (S_max, 3, 3) (identity first, padded with identities), sym_count (), obj_id,
+    obj_index, scene_id, im_id, gt_id (-1 without a matched GT), has_gt (bool), score () (detector
+    score, 1 for GT boxes).
 Targets are resampled nearest (never blended); AoLP / DoLP are never resampled.
+
+Symmetric objects (models_info lists symmetries): the pose target is T_cam_obj S* with S* the
+symmetry that brings the allocentric rotation closest to the identity (``canonical_symmetry``), and
+the NOCS target is re-expressed in that frame, so two views that look the same get the same targets
+(Pitteri et al. 2019). R_cam_obj, t_cam_obj_m, rot6d_allo, site and nocs all follow T S*; normals
+(camera frame) and the visible mask do not change.
 """
 
 from __future__ import annotations
@@ -30,14 +37,15 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datagen.layout import read_json
 from datagen.reader import DatasetReader
-from eval.symmetry import symmetry_transforms
+from eval.symmetry import axis_angle_matrix, symmetry_transforms
 
 from .augment import AugmentConfig, augment_stokes
 from .crops import crop_coords2d, crop_intrinsics, roi_dzi, roi_fixed, warp_linear, warp_nearest
 from .pose import ego_to_allo, matrix_to_rot6d, site_encode
 
 __all__ = ["PoseDataset", "SampleRef", "collate", "build_loader", "DeterministicSampler"]
-__all__ += ["model_points_subset", "symmetry_rotations", "read_detections"]
+__all__ += ["model_points_subset", "symmetry_rotations", "read_detections", "canonical_symmetry"]
+__all__ += ["nocs_apply_symmetry"]
 
 SOURCES = ("pol", "raw")
 
@@ -73,6 +81,67 @@ def symmetry_rotations(model_info: dict, n_continuous: int = 36) -> np.ndarray:
     step = math.pi / (n_continuous - 0.5)  # ceil(pi / step) == n_continuous steps over 360 degrees
     R, _ = symmetry_transforms(model_info, max_sym_disc_step=step)
     return R.astype(np.float32)
+
+
+def canonical_symmetry(R_allo: np.ndarray, model_info: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The symmetry S* = (R_s, t_s) of the model that minimises the geodesic angle between R_allo R_s
+    and the identity, over the model's symmetry set (``eval.symmetry``: S = C(theta) D, D one of the
+    discrete transforms with the identity, C(theta) a rotation about a continuous axis, or none).
+
+    The geodesic angle of R_allo R_s is arccos((tr(R_allo R_s) - 1) / 2), so S* maximises the trace.
+    For a continuous axis a (unit) and M = R_D R_allo, with Rodrigues'
+    C(theta) = cos(theta) I + sin(theta) [a]x + (1 - cos(theta)) a a^T,
+        tr(M C(theta)) = A cos(theta) + B sin(theta) + a^T M a,
+        A = tr(M) - a^T M a,  B = a . (M_23 - M_32, M_31 - M_13, M_12 - M_21)   (1-based),
+    whose maximum over theta is at theta* = atan2(B, A), with value sqrt(A^2 + B^2) + a^T M a (any
+    theta when A = B = 0). Discrete sets: the argmax over the listed transforms; both: the best
+    (D, theta*) pair. The identity for objects without symmetries.
+
+    Returns:
+        R_s (3, 3), t_s (3,) mm, float64; p -> R_s p + t_s maps the model onto itself.
+    """
+    R_allo = np.asarray(R_allo, np.float64)
+    disc = {k: v for k, v in model_info.items() if k == "symmetries_discrete"}
+    disc_R, disc_t = symmetry_transforms(disc)  # identity first; validates the entries
+    best = (-np.inf, np.eye(3), np.zeros(3))
+    axes = model_info.get("symmetries_continuous") or []
+    for R_d, t_d in zip(disc_R, disc_t, strict=True):
+        if not axes:
+            tr = float(np.trace(R_allo @ R_d))
+            if tr > best[0] + 1e-12:
+                best = (tr, R_d, t_d)
+            continue
+        M = R_d @ R_allo
+        for sym in axes:
+            a = np.asarray(sym["axis"], np.float64).reshape(3)
+            a = a / np.linalg.norm(a)
+            offset = np.asarray(sym["offset"], np.float64).reshape(3)
+            aMa = float(a @ M @ a)
+            A = float(np.trace(M)) - aMa
+            B = float(a @ np.array([M[1, 2] - M[2, 1], M[2, 0] - M[0, 2], M[0, 1] - M[1, 0]]))
+            tr = float(np.hypot(A, B)) + aMa
+            if tr > best[0] + 1e-12:
+                R_c = axis_angle_matrix(a, float(np.arctan2(B, A)) if A or B else 0.0)
+                # composition as in eval.symmetry: C after D, C about the axis through `offset`
+                best = (tr, R_c @ R_d, R_c @ t_d + offset - R_c @ offset)
+    return best[1], best[2]
+
+
+def nocs_apply_symmetry(
+    nocs: np.ndarray, mask: np.ndarray, R_s: np.ndarray, t_s_mm: np.ndarray, lo_mm: np.ndarray, size_mm
+) -> np.ndarray:
+    """NOCS of the same surface points in the frame of the pose T S: p' = R_s^T (p - t_s), renormalised.
+
+    p_mm = lo + nocs * size (the models_info box), nocs' = clip((p' - lo) / size, 0, 1) (clipping only
+    trims the sub-mm sag of faceted bodies of revolution past their box), 0 outside ``mask``.
+
+    Shape: nocs (..., 3) in [0, 1], mask (...) bool -> (..., 3) float32.
+    """
+    lo, size = np.asarray(lo_mm, np.float64), np.asarray(size_mm, np.float64)
+    p_mm = lo + np.asarray(nocs, np.float64) * size
+    q = (p_mm - np.asarray(t_s_mm, np.float64)) @ np.asarray(R_s, np.float64)  # rows: (R_s^T (p - t))^T
+    out = np.clip((q - lo) / size, 0.0, 1.0) * np.asarray(mask)[..., None]
+    return out.astype(np.float32)
 
 
 def read_detections(path: str | Path, score_min: float = 0.0) -> dict[tuple[int, int], list[dict]]:
@@ -129,6 +198,10 @@ class PoseDataset(Dataset):
         augment: augmentation strengths; None / True: ``AugmentConfig()`` when training (none at
             test), False: none.
         n_model_points, n_sym_steps: model point count and continuous-symmetry discretisation.
+        obj_ids: train / predict these objects only (None: all objects of models_info); obj_index
+            numbers them in sorted order. Detections of other objects are skipped.
+        consistent_symmetries: targets of symmetric objects through ``canonical_symmetry`` (module
+            docstring); False: as rendered (only L_R's minimum over the symmetries copes with them).
     """
 
     def __init__(
@@ -150,6 +223,8 @@ class PoseDataset(Dataset):
         pad: float = 1.5,
         match_iou: float = 0.5,
         reader: DatasetReader | None = None,
+        obj_ids: list[int] | tuple[int, ...] | None = None,
+        consistent_symmetries: bool = True,
     ):
         from .modalities import MODALITIES
 
@@ -175,7 +250,20 @@ class PoseDataset(Dataset):
                 raise ValueError(f"{self.reader.root}: source='raw' needs a sensor camera in dataset.json")
 
         objects, infos = self.reader.objects(), self.reader.models_info()
-        self.obj_ids = sorted(infos)
+        self.model_obj_ids = sorted(infos)
+        if obj_ids is None:
+            self.obj_ids = list(self.model_obj_ids)
+        else:
+            self.obj_ids = sorted({int(o) for o in obj_ids})
+            unknown = sorted(set(self.obj_ids) - set(infos))
+            if unknown or not self.obj_ids:
+                raise ValueError(
+                    f"{self.reader.root}: objects {unknown or '(none)'} not in models_info "
+                    f"(obj_ids {self.model_obj_ids})"
+                )
+        self.consistent_symmetries = bool(consistent_symmetries)
+        self.models_info = {oid: infos[oid] for oid in self.obj_ids}
+        self.diameter_m = {oid: np.float32(infos[oid]["diameter"] * 1e-3) for oid in self.obj_ids}
         self.obj_index = {oid: k for k, oid in enumerate(self.obj_ids)}
         self.prior_eta = {oid: float(objects[oid]["prior_eta"]) for oid in self.obj_ids}
         self.model_points = {
@@ -208,6 +296,8 @@ class PoseDataset(Dataset):
         if isinstance(boxes, str) and boxes == "gt":
             for sid, iid in frames:
                 for g in self._gt(sid, iid):
+                    if g["obj_id"] not in self.obj_index:
+                        continue
                     if g["px_count_visib"] > 0 and g["visib_fract"] >= min_visib_fract:
                         refs.append(
                             SampleRef(sid, iid, g["gt_id"], g["obj_id"], tuple(map(float, g["bbox_visib"])))
@@ -217,10 +307,12 @@ class PoseDataset(Dataset):
         for sid, iid in frames:
             gts = self._gt(sid, iid)
             for d in dets.get((sid, iid), []):
-                if d["obj_id"] not in self.obj_index:
+                if d["obj_id"] not in self.model_obj_ids:
                     raise ValueError(
                         f"{boxes}: detection of obj_id {d['obj_id']} not in the dataset's models"
                     )
+                if d["obj_id"] not in self.obj_index:
+                    continue  # an object this model does not estimate
                 best, best_iou = -1, match_iou
                 for g in gts:
                     if g["obj_id"] == d["obj_id"] and g["px_count_visib"] > 0:
@@ -285,6 +377,7 @@ class PoseDataset(Dataset):
             "score": np.float32(ref.score),
             "model_points_m": self.model_points[oid],
             "extent_m": self.extent_m[oid],
+            "diameter_m": self.diameter_m[oid],
             "sym_R": self.sym_R[oid],
             "sym_count": np.int64(self.sym_count[oid]),
         }
@@ -306,30 +399,72 @@ class PoseDataset(Dataset):
                 "site": z(3, np.float32),
             }
         sp, sid, iid = self.split, ref.scene_id, ref.im_id
-        g = self._gt(sid, iid)[ref.gt_id]
+        pose = self._pose_targets(ref, K, center, size)
         m = warp_nearest(self.reader.mask_visib(sp, sid, iid, ref.gt_id), center, size, O)
         nocs = warp_nearest(self.reader.nocs(sp, sid, iid), center, size, O) * m[..., None]
         normals = warp_nearest(self.reader.normals(sp, sid, iid), center, size, O) * m[..., None]
-        T = g["T_cam_obj_mm"]
-        R = torch.as_tensor(T[:3, :3], dtype=torch.float64)
-        t_m = torch.as_tensor(T[:3, 3] * 1e-3, dtype=torch.float64)
-        site = site_encode(
-            t_m,
-            torch.as_tensor(K),
-            torch.as_tensor(np.asarray(center, np.float64)),
-            torch.tensor(float(size)),
-            O,
-        )
+        R_s, t_s_mm = pose.pop("R_s"), pose.pop("t_s_mm")
+        if R_s is not None:
+            info = self.models_info[ref.obj_id]
+            lo = [info[f"min_{a}"] for a in "xyz"]
+            size_mm = [info[f"size_{a}"] for a in "xyz"]
+            nocs = nocs_apply_symmetry(nocs, m, R_s, t_s_mm, lo, size_mm)
         return {
             "has_gt": np.bool_(True),
             "mask_visib": m[None].astype(np.float32),
             "nocs": np.ascontiguousarray(np.moveaxis(nocs, 2, 0), np.float32),
             "normals": np.ascontiguousarray(np.moveaxis(normals, 2, 0), np.float32),
+            **pose,
+        }
+
+    def _pose_targets(self, ref: SampleRef, K, center, size: float) -> dict:
+        """Pose targets of a GT instance (no image read): R_cam_obj, t_cam_obj_m, rot6d_allo, site, and
+        the symmetry applied, R_s (None when none) and t_s_mm."""
+        g = self._gt(ref.scene_id, ref.im_id)[ref.gt_id]
+        T = g["T_cam_obj_mm"]
+        R = torch.as_tensor(T[:3, :3], dtype=torch.float64)
+        t_m = torch.as_tensor(T[:3, 3] * 1e-3, dtype=torch.float64)
+        R_s = t_s_mm = None
+        if self.consistent_symmetries and self.sym_count[ref.obj_id] > 1:
+            R_s, t_s_mm = canonical_symmetry(ego_to_allo(R, t_m).numpy(), self.models_info[ref.obj_id])
+            t_m = t_m + R @ torch.as_tensor(t_s_mm * 1e-3)  # T S: x = R (R_s p + t_s) + t
+            R = R @ torch.as_tensor(R_s)
+        site = site_encode(
+            t_m,
+            torch.as_tensor(np.asarray(K, np.float64)),
+            torch.as_tensor(np.asarray(center, np.float64)),
+            torch.tensor(float(size), dtype=torch.float64),
+            torch.tensor(float(self.diameter_m[ref.obj_id]), dtype=torch.float64),
+        )
+        return {
             "R_cam_obj": R.numpy().astype(np.float32),
             "t_cam_obj_m": t_m.numpy().astype(np.float32),
             "rot6d_allo": matrix_to_rot6d(ego_to_allo(R, t_m)).numpy().astype(np.float32),
             "site": site.numpy().astype(np.float32),
+            "R_s": R_s,
+            "t_s_mm": t_s_mm,
         }
+
+    def site_statistics(self) -> np.ndarray:
+        """Mean SITE target per class over the split's GT samples, with the test-time ROI (no DZI: its
+        scale and shift are zero-mean, and site is linear in them up to clipping), from the GT alone.
+
+        Shape: -> (len(obj_ids), 3) float32; a class without samples gets (0, 0, ln(pad)).
+        """
+        sums = np.zeros((len(self.obj_ids), 3))
+        counts = np.zeros(len(self.obj_ids))
+        for ref in self.samples:
+            if ref.gt_id < 0:
+                continue
+            cam = self.reader.camera(self.split, ref.scene_id, ref.im_id)
+            center, size = roi_fixed(ref.bbox, self.pad, (cam["height"], cam["width"]))
+            k = self.obj_index[ref.obj_id]
+            sums[k] += self._pose_targets(ref, cam["K"], center, size)["site"]
+            counts[k] += 1
+        mean = np.tile([0.0, 0.0, math.log(self.pad)], (len(self.obj_ids), 1))
+        seen = counts > 0
+        mean[seen] = sums[seen] / counts[seen, None]
+        return mean.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------- loading

@@ -61,7 +61,8 @@ def center_loss(site_pred: torch.Tensor, site_gt: torch.Tensor) -> torch.Tensor:
 
 
 def z_loss(site_pred: torch.Tensor, site_gt: torch.Tensor) -> torch.Tensor:
-    """|z_ratio - z_ratio_hat|. Shape: (B, 3), (B, 3) -> (B,)."""
+    """|z - z_hat|, SITE's z = ln(t_z s / (f d)) (``training.pose``): to first order the relative depth
+    error. Shape: (B, 3), (B, 3) -> (B,)."""
     return (site_pred[:, 2] - site_gt[:, 2]).abs()
 
 

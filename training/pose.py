@@ -8,12 +8,21 @@ coordinates; translations in metres.
 * Allocentric rotation: R_allo = R_view^T R_ego, where R_view is the smallest rotation taking the
   optical axis (0, 0, 1) to the ray t / |t| through the object centre. An object that keeps its
   appearance while moving across the image keeps R_allo. On the optical axis R_allo = R_ego.
-* SITE (scale-invariant translation), with c = the projection of t, b = the ROI centre and s = the
-  (square) ROI side in pixels of the full image:
-      delta_x = (c_x - b_x) / s,  delta_y = (c_y - b_y) / s,  z_ratio = t_z / (out_res / s).
-  GDR-Net divides by the unpadded box width/height b_w, b_h; the ROI here is square so b_w = b_h = s
-  (the padded side), which only rescales delta by the constant pad. z_ratio is GDR-Net's: t_z (m)
-  divided by the zoom factor out_res / s (output pixels per full-image pixel).
+* SITE (scale-invariant translation), with c = the projection of t, b = the ROI centre, s = the
+  (square) ROI side in full-image pixels, f = (f_x + f_y) / 2 of the frame's K and d = the object's
+  diameter (models_info, in the units of t):
+      delta_x = (c_x - b_x) / s,  delta_y = (c_y - b_y) / s,  z = ln(t_z s / (f d)).
+  f d / t_z is the object's projected diameter in pixels, so e^z = ROI side / projected diameter:
+  what the resampled crop shows (the crop alone cannot show f), independent of the focal length and
+  of the output resolution. e^z is at most about pad = 1.5 for an unoccluded object (its box is at
+  most its projected diameter) and DZI scales it by 0.75-1.25, so z is of order 0.1 like delta;
+  an L1 error in z is the relative depth error. The log was measured against e^z itself (Patch-PnP
+  on ground-truth maps): equal with translation in its own branch, better in a trunk shared with
+  the rotation. GDR-Net's z_ratio = t_z / (out_res / s) is neither scale-free nor focal-free: it
+  grows with t_z and with f (a crop of the same object under 1.27x the focal length has 1.27x the
+  z_ratio), and at out_res 16 it is ~6 while delta is ~0.1. GDR-Net divides delta by the unpadded
+  box width/height b_w, b_h; the ROI here is square so b_w = b_h = s (the padded side), which only
+  rescales delta by the pad.
 """
 
 from __future__ import annotations
@@ -115,32 +124,41 @@ def ego_to_allo(R_ego: torch.Tensor, t: torch.Tensor, eps: float = 1e-8) -> torc
     return view_rotation(t, eps).transpose(-1, -2) @ R_ego
 
 
+def _focal_px(K: torch.Tensor) -> torch.Tensor:
+    """f = (f_x + f_y) / 2 of intrinsics K, the focal length SITE's z uses. Shape: (..., 3, 3) -> (..., 1)."""
+    return 0.5 * (K[..., 0, 0] + K[..., 1, 1])[..., None]
+
+
 def site_encode(
     t_m: torch.Tensor,
     K: torch.Tensor,
     roi_center_px: torch.Tensor,
     roi_size_px: torch.Tensor,
-    out_res: int,
+    diameter_m: torch.Tensor,
     eps: float = 1e-8,
 ) -> torch.Tensor:
-    """Translation -> SITE (delta_x, delta_y, z_ratio) (module docstring for the definition).
+    """Translation -> SITE (delta_x, delta_y, z) (module docstring for the definition).
 
     Args:
         t_m: object centre in the camera frame, metres (t_z > 0).
-        K: full-image intrinsics.
+        K: the full frame's intrinsics (pixels).
         roi_center_px: (b_x, b_y) ROI centre in full-image pixels.
         roi_size_px: s, side of the square ROI in full-image pixels.
-        out_res: side of the head's output map in pixels (GDR-Net: 64).
+        diameter_m: the object's diameter, metres (the units of t_m).
+
+    Returns:
+        (delta_x, delta_y) in ROI sides and z = ln(t_z s / (f d)), all dimensionless.
 
     Shape:
-        t_m (..., 3), K (..., 3, 3), roi_center_px (..., 2), roi_size_px (...) -> (..., 3).
+        t_m (..., 3), K (..., 3, 3), roi_center_px (..., 2), roi_size_px (...), diameter_m (...)
+        -> (..., 3).
     """
     s = roi_size_px[..., None]
     p = (K @ t_m[..., None])[..., 0]
     c = p[..., :2] / p[..., 2:3].clamp_min(eps)
     delta = (c - roi_center_px) / s
-    z_ratio = t_m[..., 2:3] / (out_res / s)
-    return torch.cat([delta, z_ratio], dim=-1)
+    z = torch.log(t_m[..., 2:3].clamp_min(eps) * s / (_focal_px(K) * diameter_m[..., None]))
+    return torch.cat([delta, z], dim=-1)
 
 
 def site_decode(
@@ -148,18 +166,20 @@ def site_decode(
     K: torch.Tensor,
     roi_center_px: torch.Tensor,
     roi_size_px: torch.Tensor,
-    out_res: int,
+    diameter_m: torch.Tensor,
 ) -> torch.Tensor:
-    """SITE (delta_x, delta_y, z_ratio) -> translation t_m (metres): the inverse of ``site_encode``.
+    """SITE (delta_x, delta_y, z) -> translation t_m (metres): the inverse of ``site_encode``.
 
-    c = b + delta s, t_z = z_ratio out_res / s, t = t_z K^-1 (c_x, c_y, 1).
+    c = b + delta s, t_z = e^z f d / s, t = t_z K^-1 (c_x, c_y, 1), with the frame's K
+    (f = (f_x + f_y) / 2) and the object's diameter d (metres).
 
     Shape:
-        site (..., 3), K (..., 3, 3), roi_center_px (..., 2), roi_size_px (...) -> (..., 3).
+        site (..., 3), K (..., 3, 3), roi_center_px (..., 2), roi_size_px (...), diameter_m (...)
+        -> (..., 3).
     """
     s = roi_size_px[..., None]
     c = roi_center_px + site[..., :2] * s
-    t_z = site[..., 2:3] * (out_res / s)
+    t_z = torch.exp(site[..., 2:3]) * _focal_px(K) * diameter_m[..., None] / s
     uv1 = torch.cat([c, torch.ones_like(c[..., :1])], dim=-1)
     ray = torch.linalg.solve(K, uv1[..., None])[..., 0]
     return ray / ray[..., 2:3] * t_z

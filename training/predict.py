@@ -1,8 +1,10 @@
 """Inference with a teacher checkpoint: pose decoding, ADD(-S) errors, BOP CSV + ROI npz writing.
 
-Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z-ratio; K, ROI); R_cam_obj =
-R_view(t) R_allo (``training.pose``). The CSV holds R_cam_obj row-major and t in mm; the ROI npz the
-predicted normals and mask probability resampled to 64 x 64 over the ROI square.
+Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z; the frame's K, the ROI, the
+object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). The CSV holds R_cam_obj
+row-major and t in mm; the ROI npz the predicted normals and mask probability resampled to 64 x 64
+over the ROI square. A checkpoint estimates the objects it was trained on (``obj_ids``), which may
+be some of the dataset's: rows are written for those only.
 """
 
 from __future__ import annotations
@@ -18,18 +20,18 @@ from eval.metrics import ad
 from eval.results import ROI_SIZE, PoseEstimate, roi_npz_path, write_bop_results, write_roi_npz
 
 from . import data as tdata
-from .checkpoint import load_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint
 from .config import from_dict
 from .modalities import assemble_inputs
 from .models import build_model
 from .pose import allo_to_ego, rot6d_to_matrix, site_decode
 
 
-def decode_pose(out: dict, batch: dict, out_res: int) -> tuple[torch.Tensor, torch.Tensor]:
+def decode_pose(out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Network outputs -> egocentric (R_cam_obj, t_cam_obj_m), float64.
 
-    Shape: out rot6d (B, 6), site (B, 3); batch K (B, 3, 3), roi_center_px (B, 2), roi_size_px (B,)
-    -> R (B, 3, 3), t_m (B, 3).
+    Shape: out rot6d (B, 6), site (B, 3); batch K (B, 3, 3) (the full frame's), roi_center_px (B, 2),
+    roi_size_px (B,), diameter_m (B,) -> R (B, 3, 3), t_m (B, 3).
     """
     f64 = torch.float64
     R_allo = rot6d_to_matrix(out["rot6d"].to(f64))
@@ -38,7 +40,7 @@ def decode_pose(out: dict, batch: dict, out_res: int) -> tuple[torch.Tensor, tor
         batch["K"].to(f64),
         batch["roi_center_px"].to(f64),
         batch["roi_size_px"].to(f64),
-        out_res,
+        batch["diameter_m"].to(f64),
     )
     return allo_to_ego(R_allo, t_m), t_m
 
@@ -77,13 +79,44 @@ def roi_maps(out: dict, size: int = ROI_SIZE) -> tuple[np.ndarray, np.ndarray]:
     return n.permute(0, 2, 3, 1).cpu().numpy(), mask[:, 0].cpu().numpy()
 
 
+def check_site_statistics(path: str | Path, ckpt: dict) -> None:
+    """Reject (CheckpointError, one line naming the file) a checkpoint from before the focal-independent
+    SITE target: it lacks the SITE statistics (``pnp.site_mean``) and its ``obj_ids``."""
+    if "pnp.site_mean" not in ckpt["model"] or "obj_ids" not in ckpt:
+        raise CheckpointError(
+            f"{path}: checkpoint has no SITE statistics (pnp.site_mean, obj_ids): it predates the "
+            "focal-independent depth target and cannot be decoded; retrain it"
+        )
+
+
 def load_model(checkpoint: str | Path, device: torch.device):
-    """(model in eval mode, PretrainConfig, checkpoint dict) from a checkpoint file."""
+    """(model in eval mode, PretrainConfig, checkpoint dict) from a checkpoint file.
+
+    Checkpoints from before the focal-independent SITE target (no ``pnp.site_mean`` / ``obj_ids``)
+    are rejected: their depth output means something else.
+    """
     ckpt = load_checkpoint(checkpoint)
+    check_site_statistics(checkpoint, ckpt)
     cfg = from_dict(ckpt["config"])
     model = build_model(cfg.model)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{checkpoint}: state does not fit the model ({e})") from e
     return model.to(device).eval(), cfg, ckpt
+
+
+def _objects_in(data_root: str | Path, obj_ids: list[int], checkpoint: str | Path) -> list[int]:
+    """The checkpoint's objects, checked to be among the dataset's models (rows are written only for them)."""
+    from datagen.layout import read_models_info
+
+    missing = sorted(set(obj_ids) - set(read_models_info(data_root)))
+    if missing:
+        raise ValueError(
+            f"{data_root}: checkpoint {checkpoint} estimates obj_ids {obj_ids}, but {missing} are not among "
+            "the dataset's models"
+        )
+    return obj_ids
 
 
 @torch.no_grad()
@@ -104,8 +137,9 @@ def predict(
     predictions succeeded, so a failure leaves no partial output.
     """
     dev = torch.device(device)
-    model, cfg, _ = load_model(checkpoint, dev)
+    model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
+    obj_ids = [int(o) for o in ckpt["obj_ids"]]
     ds = tdata.PoseDataset(
         data_root,
         split,
@@ -114,12 +148,8 @@ def predict(
         output_res=m.output_size,
         train=False,
         boxes="gt" if detections is None else detections,
+        obj_ids=_objects_in(data_root, obj_ids, checkpoint),
     )
-    if len(ds.obj_ids) != m.num_classes:
-        raise ValueError(
-            f"{data_root}: {len(ds.obj_ids)} object models but checkpoint {checkpoint} "
-            f"was trained on {m.num_classes}"
-        )
     loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
     est, rois, normals, masks = [], [], [], []
     it = loader
@@ -131,7 +161,7 @@ def predict(
         t0 = time.perf_counter()
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-        R, t_m = decode_pose(out, batch, m.output_size)
+        R, t_m = decode_pose(out, batch)
         n, mk = roi_maps(out)
         dt = (time.perf_counter() - t0) / R.shape[0]
         score = batch.get("score", torch.ones(R.shape[0]))

@@ -13,6 +13,12 @@ as an uninterrupted one.
 
 Run directory: ``config.json`` (resolved), ``metrics.jsonl`` (one line per logged step),
 ``tb/`` (TensorBoard), ``checkpoints/last.pt`` and ``checkpoints/best.pt``.
+
+``best.pt``: with a ``val`` split, the highest validation ADD(-S) recall (ties broken by the lower mean
+ADD(-S) error); without one, the lowest training loss averaged over the last ``loss_window`` steps.
+Each logged step also records ``grad_{pnp,dec}_{term}``: the norm of the gradient of each weighted
+loss term with respect to what the terms share (the Patch-PnP convolutions, the decoder output),
+so that whether a term swamps the others is measured, not guessed.
 """
 
 from __future__ import annotations
@@ -46,7 +52,10 @@ from .config import OptimConfig, PretrainConfig, to_dict
 from .losses import check_finite, teacher_losses, total_loss
 from .modalities import assemble_inputs
 from .models import build_model
-from .predict import decode_pose, pose_errors
+from .predict import check_site_statistics, decode_pose, pose_errors
+
+# best.pt without a val split: the training loss averaged over this many last steps
+LOSS_WINDOW = 50
 
 
 def lr_at(step: int, total_steps: int, cfg: OptimConfig) -> float:
@@ -118,6 +127,7 @@ class Trainer:
             if not last.is_file():
                 raise CheckpointError(f"{last}: nothing to resume (no checkpoint in {self.run_dir})")
             self.resume_state = load_checkpoint(last)
+            check_site_statistics(last, self.resume_state)
         elif last.is_file():
             raise CheckpointError(
                 f"{last}: run directory already has a checkpoint; pass --resume or use a new --out"
@@ -146,15 +156,22 @@ class Trainer:
             train=True,
             seed=t.seed,
             augment=bool(t.augment),
+            obj_ids=t.objects,
             **ds_kw,
         )
-        cfg.model.num_classes = len(self.train_set.obj_ids)
+        self.obj_ids = list(self.train_set.obj_ids)
+        cfg.model.num_classes = len(self.obj_ids)
         self.cfg = cfg.validate()
         if self.resume_state is not None:
             check_compatible(last, self.resume_state["config"], to_dict(self.cfg))
+            if list(self.resume_state.get("obj_ids", [])) != self.obj_ids:
+                got = self.resume_state.get("obj_ids")
+                raise CheckpointError(f"{last}: checkpoint objects {got} vs requested {self.obj_ids}")
         self.val_set = None
         if t.val_split and (self.data_root / t.val_split).is_dir():
-            self.val_set = tdata.PoseDataset(self.data_root, t.val_split, train=False, seed=t.seed, **ds_kw)
+            self.val_set = tdata.PoseDataset(
+                self.data_root, t.val_split, train=False, seed=t.seed, obj_ids=self.obj_ids, **ds_kw
+            )
         self.local_batch = t.batch_size // self.dist.world
         self.steps_per_epoch = len(self.train_set) // t.batch_size
         if self.steps_per_epoch < 1:
@@ -164,7 +181,10 @@ class Trainer:
             )
         self.total_steps = t.max_steps or t.epochs * self.steps_per_epoch
 
-        self.model = build_model(self.cfg.model, seed=t.seed).to(self.device)
+        self.model = build_model(self.cfg.model, seed=t.seed)
+        # SITE's per-class offset = the training targets' mean (saved in the checkpoint's model state)
+        self.model.pnp.set_site_mean(torch.from_numpy(self.train_set.site_statistics()))
+        self.model = self.model.to(self.device)
         if self.dist.world > 1 and self.device.type == "cuda" and self.cfg.model.norm == "batch":
             self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.opt = torch.optim.Adam(
@@ -175,6 +195,8 @@ class Trainer:
             self.amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
         self.step, self.epoch, self.epoch_step, self.best = 0, 0, 0, None
+        self.loss_window = LOSS_WINDOW
+        self.recent_losses: list[float] = []  # the last loss_window training losses (best.pt without val)
         self.validated = False
         if self.resume_state is not None:
             self._load_state(self.resume_state)
@@ -198,6 +220,8 @@ class Trainer:
             "epoch_step": self.epoch_step,
             "total_steps": self.total_steps,
             "best": self.best,
+            "recent_losses": list(self.recent_losses),
+            "obj_ids": list(self.obj_ids),
             "rng": rng_state(),
         }
 
@@ -212,6 +236,7 @@ class Trainer:
             self.scaler.load_state_dict(s["scaler"])
         self.step, self.epoch, self.epoch_step = int(s["step"]), int(s["epoch"]), int(s["epoch_step"])
         self.best = s.get("best")
+        self.recent_losses = [float(x) for x in s.get("recent_losses", [])]
         set_rng_state(s["rng"])
 
     def save(self, name: str) -> None:
@@ -239,17 +264,19 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast("cuda", dtype=self.amp_dtype)
 
-    def train_step(self, batch: dict) -> dict[str, float]:
-        """One optimiser step on an assembled batch; returns the (rank-local) loss means."""
+    def train_step(self, batch: dict, grad_norms: bool = False) -> dict[str, float]:
+        """One optimiser step on an assembled batch; returns the (rank-local) loss means and, with
+        ``grad_norms``, ``grad_{pnp,dec}_{term}`` (``term_grad_norms``)."""
         m = self.cfg.model
         for g in self.opt.param_groups:
             g["lr"] = lr_at(self.step, self.total_steps, self.cfg.optim)
         self.net.train()
-        with self._autocast():
+        with self._autocast(), _capture(self.model, grad_norms) as feats:
             out = self.net(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
         terms = teacher_losses(out, batch, m.use_normals, self.cfg.loss.mask_loss)
         check_finite(terms, self.step + 1, batch)  # 1-based, as in metrics.jsonl
         loss, means = total_loss(terms, self.cfg.loss)
+        norms = term_grad_norms(means, feats, self.cfg.loss) if grad_norms else {}
         self.opt.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         if self.cfg.optim.grad_clip > 0:
@@ -258,7 +285,9 @@ class Trainer:
         self.scaler.step(self.opt)
         self.scaler.update()
         self.step += 1
-        return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in means.items()}}
+        rec = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in means.items()}}
+        self.recent_losses = (self.recent_losses + [rec["loss"]])[-self.loss_window :]
+        return {**rec, **norms}
 
     def fit(self) -> dict:
         """Train until total_steps (or stop_after); returns a summary {step, epoch, best, last_loss}."""
@@ -289,7 +318,8 @@ class Trainer:
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)
                     t_in = time.perf_counter()
-                    last = self.train_step(batch)
+                    logging = (self.step + 1) % t.log_every == 0 or self.step + 1 == self.total_steps
+                    last = self.train_step(batch, grad_norms=logging)
                     self.epoch_step += 1
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)
@@ -303,7 +333,7 @@ class Trainer:
                     if self.step % t.log_every == 0 or self.step == self.total_steps:
                         self._log(window.flush())
                     if t.val_every and self.step % t.val_every == 0:
-                        self._validate_and_keep_best(last)
+                        self._validate_and_keep_best()
                     if self.step % t.ckpt_every == 0:
                         self.save("last.pt")
                     if self.epoch_step >= self.steps_per_epoch:
@@ -316,7 +346,7 @@ class Trainer:
                     self.epoch += 1
                     self.epoch_step = 0
                     if not t.val_every:
-                        self._validate_and_keep_best(last)
+                        self._validate_and_keep_best()
         except KeyboardInterrupt:
             self.save("last.pt")
             raise
@@ -325,7 +355,7 @@ class Trainer:
                 bar.close()
         self.save("last.pt")
         if not self.validated:  # a run shorter than an epoch still gets a best.pt
-            self._validate_and_keep_best(last)
+            self._validate_and_keep_best()
         if self.writer is not None:
             self.writer.close()
         if self.dist.main:
@@ -361,7 +391,7 @@ class Trainer:
             f.write(json.dumps(rec, sort_keys=True) + "\n")
         for k, v in rec.items():
             if k not in ("step", "epoch"):
-                self.writer.add_scalar(k.replace("loss_", "loss/"), v, self.step)
+                self.writer.add_scalar(k.replace("loss_", "loss/").replace("grad_", "grad/", 1), v, self.step)
         self.writer.flush()
 
     # ------------------------------------------------------------------------------- validation
@@ -380,7 +410,7 @@ class Trainer:
             batch = assemble_inputs(raw, self.cfg.model.modality, self.device)
             with self._autocast():
                 out = self.model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-            R, t_m = decode_pose(out, batch, self.cfg.model.output_size)
+            R, t_m = decode_pose(out, batch)
             e = pose_errors(R, t_m, batch)
             errs += e.tolist()
             rel += [err / self.diameter_m[int(o)] for err, o in zip(e, batch["obj_id"].tolist(), strict=True)]
@@ -390,7 +420,7 @@ class Trainer:
             "add_s_mean_m": float(np.mean(errs)),
         }
 
-    def _validate_and_keep_best(self, last: dict) -> None:
+    def _validate_and_keep_best(self) -> None:
         self.validated = True
         if not self.dist.main:
             if self.dist.world > 1:
@@ -398,11 +428,12 @@ class Trainer:
             return
         val = self.validate()
         if val is not None:
-            score = val["add_s_recall"]
+            # recall first; the mean error breaks ties (early on every recall is 0)
+            score = [val["add_s_recall"], -val["add_s_mean_m"]]
             self._log_val(val)
-        else:
-            score = -last["loss"] if last else None  # higher is better
-        if score is not None and (self.best is None or score > self.best):
+        else:  # the mean over the last loss_window steps: one batch's loss is mostly noise
+            score = [-float(np.mean(self.recent_losses))] if self.recent_losses else None  # higher is better
+        if score is not None and (self.best is None or score > list(self.best)):
             self.best = score
             save_checkpoint(self.ckpt_dir / "best.pt", self.state_dict())
         if self.dist.world > 1:
@@ -420,6 +451,43 @@ class Trainer:
             self.writer.add_scalar(f"val/{k}", v, self.step)
 
 
+@contextlib.contextmanager
+def _capture(model: torch.nn.Module, enabled: bool):
+    """Record the outputs of the Patch-PnP trunk (``pnp.trunk``: what rotation and SITE share) and of
+    the decoder (what all geometry and, through Patch-PnP, pose terms share) during a forward pass."""
+    feats: dict[str, torch.Tensor] = {}
+    handles = []
+    if enabled:
+        for name, mod in (
+            ("pnp", getattr(model.pnp, "trunk", None)),
+            ("dec", getattr(model, "decoder", None)),
+        ):
+            if mod is not None:
+                handles.append(mod.register_forward_hook(lambda _m, _i, o, n=name: feats.__setitem__(n, o)))
+    try:
+        yield feats
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def term_grad_norms(means: dict[str, torch.Tensor], feats: dict[str, torch.Tensor], cfg) -> dict[str, float]:
+    """|d(w_k L_k) / d features| for every weighted term k and captured feature (``_capture``):
+    how hard each term pulls on what it shares with the others (a term that does not reach a
+    feature is left out). Keys ``grad_{feature}_{term}``."""
+    out = {}
+    names = list(feats)
+    for k, v in means.items():
+        w = getattr(cfg, f"w_{k}")
+        if w == 0 or not v.requires_grad:
+            continue
+        grads = torch.autograd.grad(w * v, [feats[n] for n in names], retain_graph=True, allow_unused=True)
+        for n, g in zip(names, grads, strict=True):
+            if g is not None:
+                out[f"grad_{n}_{k}"] = float(g.float().norm())
+    return out
+
+
 class _Window:
     """Accumulates timings and losses between two log lines."""
 
@@ -429,6 +497,7 @@ class _Window:
     def reset(self):
         self.n, self.samples, self.t_data, self.t_inputs, self.t_compute = 0, 0, 0.0, 0.0, 0.0
         self.sums: dict[str, float] = {}
+        self.last: dict[str, float] = {}
 
     def add(self, t_data, t_inputs, t_compute, samples, losses):
         self.n += 1
@@ -437,13 +506,17 @@ class _Window:
         self.t_inputs += t_inputs
         self.t_compute += t_compute
         for k, v in losses.items():
-            self.sums[k] = self.sums.get(k, 0.0) + v
+            if k.startswith("grad_"):  # measured on the logged step only
+                self.last[k] = v
+            else:
+                self.sums[k] = self.sums.get(k, 0.0) + v
 
     def flush(self) -> dict:
         if not self.n:
             return {}
         total = self.t_data + self.t_inputs + self.t_compute
         rec = {("loss" if k == "loss" else f"loss_{k}"): v / self.n for k, v in self.sums.items()}
+        rec.update(self.last)
         rec.update(
             samples_per_s=self.samples / max(total, 1e-9),
             time_data=self.t_data / max(total, 1e-9),

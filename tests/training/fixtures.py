@@ -10,9 +10,11 @@ background. Files go through the real writers (``datagen.assets.write_models``,
 ``datagen.writer.write_frame``) and layout; scene JSONs and dataset.json are assembled from the
 frame records (several splits can be written into one root).
 
-    make_tiny_dataset(root, n_frames=3, width=64, height=48, seed=0, split="train", with_raw=False)
+    make_tiny_dataset(root, n_frames=3, width=64, height=48, seed=0, split="train", with_raw=False,
+                      poses=None)
 
-Frame ``n_frames - 1`` puts the cylinder mostly behind the box (low visible fraction).
+Frame ``n_frames - 1`` puts the cylinder mostly behind the box (low visible fraction). ``poses``
+replaces the random layouts: per frame a list of (obj_id, T_cam_obj (4, 4), metres).
 """
 
 from __future__ import annotations
@@ -178,6 +180,7 @@ def make_tiny_dataset(
     seed: int = 0,
     split: str = "train",
     with_raw: bool = False,
+    poses: list[list[tuple[int, np.ndarray]]] | None = None,
 ) -> Path:
     """Write the tiny dataset (module docstring) into ``root`` (created); returns ``root``.
 
@@ -210,7 +213,7 @@ def make_tiny_dataset(
         },
     )
     records = []
-    for im_id, insts in enumerate(_poses(rng, n_frames)):
+    for im_id, insts in enumerate(_poses(rng, n_frames) if poses is None else poses):
         index, depth, normals, nocs, amodal = _ray_cast(meshes, insts, K, width, height)
         S = synth_stokes(index, normals, insts, K)
         spec = FrameSpec(

@@ -72,7 +72,7 @@ def test_targets_are_consistent(tiny):
             b["K"][k].double(),
             b["roi_center_px"][k].double(),
             b["roi_size_px"][k].double(),
-            O,
+            b["diameter_m"][k].double(),
         )
         assert torch.allclose(t_dec, t, atol=1e-6)
         # NOCS target at output res maps back onto the model surface ...
@@ -85,7 +85,10 @@ def test_targets_are_consistent(tiny):
         size = np.array([inf[f"size_{a}"] for a in "xyz"])
         p_obj_mm = lo + nocs * size
         _, dist, _ = trimesh.proximity.closest_point(meshes[oid], p_obj_mm)
-        assert dist.max() < 0.05
+        # the cylinder's target frame turns by any angle about its axis (consistent symmetric targets):
+        # points of its 24 flat facets then lie up to the facets' sag r (1 - cos(pi / 24)) off the mesh
+        tol = 0.05 + (20.0 * (1 - np.cos(np.pi / 24)) if oid == OBJ_CYL else 0.0)
+        assert dist.max() < tol
         # ... and projects, with the output-res crop intrinsics, into the pixel that holds it
         Ko = crop_intrinsics(
             b["K"][k].double().numpy(), b["roi_center_px"][k].double().numpy(), float(b["roi_size_px"][k]), O
@@ -226,3 +229,21 @@ def test_bad_arguments(tiny, tmp_path):
         PoseDataset(no_raw, "train", source="raw")
     with pytest.raises(FileNotFoundError, match="split"):
         PoseDataset(no_raw, "val")
+
+
+def test_site_targets_do_not_depend_on_the_focal_length(tmp_path):
+    # the same layouts rendered at twice the resolution: twice the focal length and twice the box
+    # sizes, the same crops up to pixel quantisation of the boxes
+    small = make_tiny_dataset(tmp_path / "f1", n_frames=3, width=64, height=48)
+    large = make_tiny_dataset(tmp_path / "f2", n_frames=3, width=128, height=96)
+    a = PoseDataset(small, "train", input_res=16, output_res=4, train=False)
+    b = PoseDataset(large, "train", input_res=16, output_res=4, train=False)
+    assert [(r.im_id, r.gt_id) for r in a.samples] == [(r.im_id, r.gt_id) for r in b.samples]
+    assert b.reader.camera("train", 0, 0)["K"][0, 0] == 2 * a.reader.camera("train", 0, 0)["K"][0, 0]
+    for i in range(len(a)):
+        sa, sb = a[i], b[i]
+        assert sb["roi_size_px"] == pytest.approx(2 * sa["roi_size_px"], rel=0.15)
+        # the box quantisation at 64 px (objects ~20 px wide) bounds the difference: z is a log ratio,
+        # a focal-dependent target (GDR-Net's t_z s / out_res) would differ by ln 2 = 0.69 here
+        assert abs(float(sa["site"][2] - sb["site"][2])) < 0.1
+        assert np.abs(sa["site"][:2] - sb["site"][:2]).max() < 0.05

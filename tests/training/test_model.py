@@ -144,3 +144,12 @@ def test_config_validation_and_round_trip():
     assert (paper.model.backbone, paper.model.input_size, paper.model.output_size) == ("resnet34", 256, 64)
     assert (paper.train.batch_size, paper.optim.lr) == (8, 2e-4)
     assert "modality" in field_help(type(cfg.model)) and "rgb" in field_help(type(cfg.model))["modality"]
+
+
+def test_cpu_roi96_preset_gives_thin_objects_more_output_pixels():
+    small, roi96 = resolve("cpu-small"), resolve("cpu-roi96", {"model.num_classes": 2})
+    assert (roi96.model.input_size, roi96.model.output_size) == (96, 24)
+    assert roi96.preset == "cpu-roi96" and roi96.train == small.train and roi96.optim == small.optim
+    model = build_model(roi96.model).eval()
+    out = _run(model, roi96, _inputs(96))
+    assert out["nocs"].shape == (B, 3, 24, 24) and out["site"].shape == (B, 3)

@@ -120,25 +120,57 @@ def test_allo_gradcheck():
     assert torch.autograd.gradcheck(lambda tt: allo_to_ego(R, tt), (t,))
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_site_round_trip(dtype):
-    g = torch.Generator().manual_seed(7)
-    B = 30
+def _site_case(B, seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
     t = torch.randn(B, 3, generator=g, dtype=torch.float64) * 0.1
     t[:, 2] = t[:, 2].abs() + 0.4
     K = torch.tensor([[600.0, 0.5, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     K = K.expand(B, 3, 3)
     c = torch.rand(B, 2, generator=g, dtype=torch.float64) * 400 + 100
     s = torch.rand(B, generator=g, dtype=torch.float64) * 200 + 40
-    t, K, c, s = (x.to(dtype) for x in (t, K, c, s))
-    site = site_encode(t, K, c, s, out_res=64)
+    d = torch.rand(B, generator=g, dtype=torch.float64) * 0.2 + 0.02
+    return tuple(x.to(dtype) for x in (t, K, c, s, d))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_site_round_trip(dtype):
+    t, K, c, s, d = _site_case(30, 7, dtype)
+    site = site_encode(t, K, c, s, d)
     tol = 1e-4 if dtype == torch.float32 else 1e-12
-    assert torch.allclose(site_decode(site, K, c, s, 64), t, atol=tol)
-    # the definition itself: delta = (projected centre - roi centre) / side, z_ratio = t_z / (64 / s)
+    assert torch.allclose(site_decode(site, K, c, s, d), t, atol=tol)
+    # the definition itself: delta = (projected centre - roi centre) / side, z = ln(t_z s / (f d))
     p = (K @ t[..., None])[..., 0]
     proj = p[:, :2] / p[:, 2:]
     assert torch.allclose(site[:, :2], (proj - c) / s[:, None], atol=tol)
-    assert torch.allclose(site[:, 2], t[:, 2] * s / 64, atol=tol)
+    f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    assert torch.allclose(site[:, 2], torch.log(t[:, 2] * s / (f * d)), atol=tol)
+
+
+def test_site_is_the_same_for_the_same_crop_under_another_focal_length():
+    # a camera with k x the focal length (K scaled with the image) sees the object k x larger: box,
+    # ROI centre and side all scale by k and the resampled crop is the same image. Its SITE target
+    # must be the same, and the same network output must decode to the same translation in both.
+    t, K, c, s, d = _site_case(20, 8)
+    for k in (455.0 / 580.0, 2.0):
+        A = torch.diag(torch.tensor([k, k, 1.0], dtype=torch.float64))
+        K2, c2, s2 = A @ K, c * k, s * k
+        site1, site2 = site_encode(t, K, c, s, d), site_encode(t, K2, c2, s2, d)
+        assert torch.allclose(site1, site2, atol=1e-12)
+        out = site1 + torch.tensor([0.03, -0.02, 0.1], dtype=torch.float64)  # any prediction
+        t1, t2 = site_decode(out, K, c, s, d), site_decode(out, K2, c2, s2, d)
+        assert torch.allclose(t1, t2, atol=1e-12)
+        assert (t1 - t).norm(dim=-1).min() > 1e-3  # the prediction was not the GT
+    # depth is what the crop shows: twice as far away (half the projected size) is ln 2 more z
+    far = site_encode(t * torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64), K, c, s, d)
+    assert torch.allclose(
+        far[:, 2] - site_encode(t, K, c, s, d)[:, 2], torch.full((20,), math.log(2), dtype=torch.float64)
+    )
+
+
+def test_site_gradcheck():
+    t, K, c, s, d = _site_case(3, 9)
+    site = site_encode(t, K, c, s, d).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: site_decode(x, K, c, s, d), (site,))
 
 
 def test_rot6d_rejects_wrong_shape():

@@ -9,12 +9,13 @@ import torch
 from datagen import layout
 from eval.results import check_roi_alignment, read_bop_results, read_roi_npz, roi_npz_path
 from polar6d.cli import main as cli_main
+from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import resolve
 from training.data import PoseDataset, build_loader
 from training.predict import decode_pose, pose_errors
 from training.trainer import Trainer
 
-from .fixtures import make_tiny_dataset
+from .fixtures import OBJ_CYL, make_tiny_dataset
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,7 @@ def test_decode_of_the_gt_encoding_recovers_the_gt_pose(trained):
     root, _ = trained
     ds = PoseDataset(root, "train", input_res=32, output_res=8, train=True, seed=3)  # DZI: off-centre ROIs
     batch = next(iter(build_loader(ds, 4, shuffle=False, seed=0, epoch=0)))
-    R, t_m = decode_pose({"rot6d": batch["rot6d_allo"], "site": batch["site"]}, batch, 8)
+    R, t_m = decode_pose({"rot6d": batch["rot6d_allo"], "site": batch["site"]}, batch)
     torch.testing.assert_close(R, batch["R_cam_obj"].double(), atol=1e-5, rtol=0)
     torch.testing.assert_close(t_m, batch["t_cam_obj_m"].double(), atol=1e-6, rtol=1e-5)
     assert np.all(pose_errors(R, t_m, batch) < 1e-5)
@@ -114,3 +115,77 @@ def test_predict_with_detections_and_bad_inputs(trained, tmp_path, capsys):
     broken.write_bytes(ckpt.read_bytes()[:1000])
     assert cli_main(base + ["--out", str(tmp_path / "b.csv"), "--gt-boxes", "--checkpoint", str(broken)]) == 2
     assert "broken.pt" in capsys.readouterr().err and not (tmp_path / "b.csv").exists()
+
+
+def test_predict_with_a_checkpoint_of_some_objects(trained, tmp_path, capsys):
+    root, _ = trained
+    run = tmp_path / "cyl"
+    cfg = resolve(
+        "tiny",
+        {
+            "train.batch_size": 1,
+            "train.max_steps": 1,
+            "train.device": "cpu",
+            "train.threads": 1,
+            "train.objects": [OBJ_CYL],
+        },
+    )
+    Trainer(cfg, root, run, progress=False).fit()
+    ckpt = run / "checkpoints" / "last.pt"
+    out = tmp_path / "cyl.csv"
+    base = ["predict", "--checkpoint", str(ckpt), "--data", str(root), "--split", "train", "--no-progress"]
+    assert cli_main(base + ["--out", str(out), "--gt-boxes"]) == 0
+    est = read_bop_results(out)
+    gt = layout.read_scene_gt_info(root, "train", 0)
+    gts = layout.read_scene_gt(root, "train", 0)
+    n_cyl = sum(
+        1
+        for im, lst in gt.items()
+        for k, g in enumerate(lst)
+        if gts[im][k]["obj_id"] == OBJ_CYL and g["visib_fract"] >= 0.1 and g["px_count_visib"] > 0
+    )
+    assert len(est) == n_cyl > 0 and {e.obj_id for e in est} == {OBJ_CYL}
+    # detections of the other object are skipped, not an error; an unknown object still is
+    dets = [
+        {
+            "scene_id": 0,
+            "image_id": im,
+            "category_id": gts[im][k]["obj_id"],
+            "bbox": g["bbox_visib"],
+            "score": 1,
+        }
+        for im, lst in gt.items()
+        for k, g in enumerate(lst)
+        if g["px_count_visib"] > 0
+    ]
+    det_path = tmp_path / "dets.json"
+    det_path.write_text(json.dumps(dets))
+    assert cli_main(base + ["--out", str(tmp_path / "d.csv"), "--detections", str(det_path)]) == 0
+    est = read_bop_results(tmp_path / "d.csv")
+    assert len(est) == sum(d["category_id"] == OBJ_CYL for d in dets) and {e.obj_id for e in est} == {OBJ_CYL}
+    # a checkpoint of an object the dataset does not have
+    state = load_checkpoint(ckpt)
+    state["obj_ids"] = [9]
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, {k: v for k, v in state.items() if k != "format"})
+    capsys.readouterr()
+    assert (
+        cli_main(base[:2] + [str(other)] + base[3:] + ["--out", str(tmp_path / "o.csv"), "--gt-boxes"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "[9]" in err and not (tmp_path / "o.csv").exists()
+
+
+def test_checkpoint_from_before_the_new_site_target_is_rejected(trained, tmp_path, capsys):
+    root, ckpt = trained
+    state = load_checkpoint(ckpt)
+    old = {k: v for k, v in state.items() if k not in ("format", "obj_ids")}
+    old["model"] = {k: v for k, v in state["model"].items() if k != "pnp.site_mean"}
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, old)
+    args = ["predict", "--checkpoint", str(path), "--data", str(root), "--split", "train", "--no-progress"]
+    capsys.readouterr()
+    assert cli_main(args + ["--out", str(tmp_path / "r.csv"), "--gt-boxes"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert str(path) in err and "SITE statistics" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r.csv").exists()

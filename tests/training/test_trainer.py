@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -181,3 +182,74 @@ def test_non_finite_input_stops_before_the_update_and_names_the_sample(data, tmp
     ids = (int(batch["scene_id"][1]), int(batch["im_id"][1]), int(batch["gt_id"][1]))
     assert e.value.step == 1 and e.value.samples == [ids] and e.value.term in str(e.value)
     assert torch.equal(_params(tr.model), before)
+
+
+def _records(run):
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_best_checkpoint_is_the_best_validation_score(data, tmp_path):
+    run = tmp_path / "val"
+    tr = Trainer(_cfg(**{"train.max_steps": 5, "train.val_every": 1}), data, run, progress=False)
+    tr.fit()
+    val = [r for r in _records(run) if "val_add_s_recall" in r]
+    assert [r["step"] for r in val] == [1, 2, 3, 4, 5]
+    scores = [(r["val_add_s_recall"], -r["val_add_s_mean_m"]) for r in val]
+    assert len(set(scores)) > 1  # the choice is not trivial
+    want = val[scores.index(max(scores))]  # first of the best: later ties do not replace it
+    best = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert best["step"] == want["step"]
+    assert best["best"] == pytest.approx([want["val_add_s_recall"], -want["val_add_s_mean_m"]])
+
+
+def test_best_checkpoint_without_val_is_the_best_running_mean_loss(data, tmp_path):
+    run = tmp_path / "noval"
+    cfg = _cfg(**{"train.max_steps": 8, "train.val_every": 1, "train.val_split": "none"})
+    tr = Trainer(cfg, data, run, progress=False)
+    assert tr.val_set is None
+    tr.loss_window = 3
+    tr.fit()
+    losses = [r["loss"] for r in _records(run) if "loss" in r]
+    assert len(losses) == 8 and not any("val_add_s_recall" in r for r in _records(run))
+    running = [np.mean(losses[max(0, k - 2) : k + 1]) for k in range(8)]  # the last 3 steps
+    want = int(np.argmin(running)) + 1
+    best = load_checkpoint(run / "checkpoints" / "best.pt")
+    assert best["step"] == want and best["best"] == pytest.approx([-running[want - 1]], rel=1e-5)
+    # saved and restored with the run, so a resumed run keeps choosing by the same window
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["recent_losses"] == pytest.approx(losses[-3:])
+
+
+def test_objects_subset_and_gradient_norms_are_logged(data, tmp_path, capsys):
+    out = tmp_path / "one"
+    common = ["pretrain", "--data", str(data), "--out", str(out), "--device", "cpu", "--no-progress"]
+    args = common + ["--preset", "tiny", "--batch-size", "2", "--max-steps", "2", "--threads", "1"]
+    assert cli_main(args + ["--objects", "1"]) == 0
+    ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert ckpt["obj_ids"] == [1] and ckpt["config"]["model"]["num_classes"] == 1
+    assert ckpt["config"]["train"]["objects"] == [1]
+    assert ckpt["model"]["pnp.site_mean"].shape == (1, 3)
+    rec = [r for r in _records(out) if "loss" in r][-1]
+    for k in (
+        "grad_pnp_rot",
+        "grad_pnp_center",
+        "grad_pnp_z",
+        "grad_dec_xyz",
+        "grad_dec_rot",
+        "grad_dec_mask",
+    ):
+        assert rec[k] > 0, k
+    assert "grad_pnp_xyz" not in rec  # L_xyz does not reach Patch-PnP
+    tr = Trainer(_cfg(**{"train.max_steps": 1, "train.objects": [2]}), data, tmp_path / "two", progress=False)
+    assert {s.obj_id for s in tr.train_set.samples} == {2} and tr.obj_ids == [2]
+    assert {s.obj_id for s in tr.val_set.samples} == {2}
+    # the head's SITE offset starts at the class's mean target (test-time ROIs: DZI is zero-mean)
+    from training.data import PoseDataset
+
+    fixed = PoseDataset(data, "train", input_res=32, output_res=8, train=False, obj_ids=[2])
+    site = np.stack([fixed[i]["site"] for i in range(len(fixed))])
+    np.testing.assert_allclose(tr.model.pnp.site_mean[0].numpy(), site.mean(0), atol=1e-6)
+    capsys.readouterr()
+    assert cli_main(common[:4] + [str(tmp_path / "bad"), "--preset", "tiny", "--objects", "7"]) == 2
+    assert "7" in capsys.readouterr().err and not (tmp_path / "bad" / "checkpoints").exists()
+    assert cli_main(common + ["--resume", "--objects", "2"]) == 2
+    assert "objects" in capsys.readouterr().err

@@ -81,10 +81,30 @@ class GeometryHead(nn.Module):
         return out
 
 
-class PatchPnP(nn.Module):
-    """GDR-Net's learnable PnP: geometry maps -> allocentric rot6d + SITE (dx, dy, z-ratio).
+def _fc_stack(cin: int, fc: tuple[int, int]) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Flatten(),
+        nn.Linear(cin, fc[0]),
+        nn.LeakyReLU(0.1, inplace=True),
+        nn.Linear(fc[0], fc[1]),
+        nn.LeakyReLU(0.1, inplace=True),
+    )
 
-    3 x [conv 3x3 stride 2, GroupNorm, ReLU] -> flatten -> FC -> FC -> per-class rot6d (6) and SITE (3).
+
+class PatchPnP(nn.Module):
+    """GDR-Net's learnable PnP: geometry maps -> allocentric rot6d + SITE (dx, dy, z).
+
+    3 x [conv 3x3 stride 2, GroupNorm, ReLU] (shared) -> flatten -> per branch FC -> FC -> per-class
+    rot6d (6) | SITE (3). GDR-Net shares the FC layers too; here translation has FC layers of its own
+    and only the convolutions are shared. Measured on ground-truth maps of the teapot (1600 steps,
+    batch 8, mean of 6 seeds; held-out ADD(-S) with the GT translation / ADD(-S) / median translation
+    error): shared FCs 46 % / 20 % / 18.8 mm, separate FCs 47 % / 22 % / 16.1 mm, two separate heads
+    33 % / 20 % / 13.0 mm (the rotation then gets no help from the translation terms).
+
+    SITE's output is ``site_mean`` (per class, a buffer: the training set's mean target, set by the
+    trainer with ``set_site_mean`` and saved in the checkpoint) plus ``fc_site``'s, i.e. fc_site's bias
+    starts at the mean (with Adam the same steps as initialising the bias there), so L_z starts at the
+    target's spread instead of its magnitude.
     Shape: x (B, C_in, O, O), obj_index (B,) -> rot6d (B, 6), site (B, 3).
     """
 
@@ -99,17 +119,29 @@ class PatchPnP(nn.Module):
         side = out_size
         for _ in range(3):
             side = (side + 1) // 2
-        self.fc = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(channels * side * side, fc[0]),
-            nn.LeakyReLU(0.1, inplace=True),
-            nn.Linear(fc[0], fc[1]),
-            nn.LeakyReLU(0.1, inplace=True),
-        )
+        self.rot_fc = _fc_stack(channels * side * side, fc)
+        self.site_fc = _fc_stack(channels * side * side, fc)
         self.num_classes = num_classes
         self.fc_rot = nn.Linear(fc[1], 6 * num_classes)
         self.fc_site = nn.Linear(fc[1], 3 * num_classes)
+        self.register_buffer("site_mean", torch.zeros(num_classes, 3))
+
+    @property
+    def trunk(self) -> nn.Module:
+        """The last module whose output rotation and SITE share (for gradient-norm measurements)."""
+        return self.convs
+
+    def set_site_mean(self, mean: torch.Tensor) -> None:
+        """Set the per-class SITE offset. Shape: (num_classes, 3)."""
+        mean = torch.as_tensor(mean, dtype=self.site_mean.dtype)
+        if mean.shape != self.site_mean.shape or not torch.isfinite(mean).all():
+            raise ValueError(
+                f"site_mean: expected finite {tuple(self.site_mean.shape)}, got {tuple(mean.shape)}"
+            )
+        self.site_mean.copy_(mean)
 
     def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.fc(self.convs(x))
-        return select_class(self.fc_rot(h), obj_index, 6), select_class(self.fc_site(h), obj_index, 3)
+        h = self.convs(x)
+        rot6d = select_class(self.fc_rot(self.rot_fc(h)), obj_index, 6)
+        site = select_class(self.fc_site(self.site_fc(h)), obj_index, 3)
+        return rot6d, site + self.site_mean[obj_index.long()].to(site.dtype)
