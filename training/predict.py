@@ -98,7 +98,7 @@ def load_model(checkpoint: str | Path, device: torch.device):
     ckpt = load_checkpoint(checkpoint)
     check_site_statistics(checkpoint, ckpt)
     cfg = from_dict(ckpt["config"])
-    model = build_model(cfg.model)
+    model = build_model(cfg.model, load_pretrained=False)  # weights come from the checkpoint
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as e:

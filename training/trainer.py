@@ -181,7 +181,8 @@ class Trainer:
             )
         self.total_steps = t.max_steps or t.epochs * self.steps_per_epoch
 
-        self.model = build_model(self.cfg.model, seed=t.seed)
+        # on resume the weights come from last.pt: do not re-read (or require) the pretrained file
+        self.model = build_model(self.cfg.model, seed=t.seed, load_pretrained=self.resume_state is None)
         # SITE's per-class offset = the training targets' mean (saved in the checkpoint's model state)
         self.model.pnp.set_site_mean(torch.from_numpy(self.train_set.site_statistics()))
         self.model = self.model.to(self.device)
