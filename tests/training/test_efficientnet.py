@@ -22,6 +22,8 @@ from training.models.efficientnet import (
     lite0_weights_path,
 )
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 # Lite0 as published (Tan & Le 2019, EfficientNet-B0 without SE): (repeats, kernel, stride, expand, out),
 # written out here independently of the module's table so the two check each other
 PUBLISHED = [(1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80), (3, 5, 1, 6, 112)]
@@ -43,14 +45,6 @@ REAL_SAMPLE = {
     "_fc.weight": (1000, 1280),
 }
 N_REAL_KEYS = 296
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the test machine's cores are shared
-    yield
-    torch.set_num_threads(n)
 
 
 def published_state_dict_shapes() -> dict[str, tuple[int, ...]]:

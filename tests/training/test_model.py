@@ -10,15 +10,9 @@ from training.config import ConfigError, field_help, from_dict, resolve, to_dict
 from training.models import build_model
 from training.models.heads import select_class
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 B = 3
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the test machine's cores are shared
-    yield
-    torch.set_num_threads(n)
 
 
 def _inputs(R, seed=0):

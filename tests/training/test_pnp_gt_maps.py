@@ -16,15 +16,9 @@ from training.models.heads import PatchPnP
 
 from .fixtures import make_tiny_dataset
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 STEPS, BATCH, O = 150, 8, 16
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the test machine's cores are shared
-    yield
-    torch.set_num_threads(n)
 
 
 def _gt_maps(b: dict) -> torch.Tensor:
