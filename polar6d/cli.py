@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 # name -> (module, one-line help)
@@ -27,6 +28,26 @@ class UserError(Exception):
     """A problem with the user's input: printed without a traceback, exit code 2."""
 
 
+class _UsageError(Exception):
+    """A command line argparse rejects (raised instead of argparse's usage dump + SystemExit)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error: ``PROG: error: MESSAGE (see PROG --help)``."""
+
+    def error(self, message: str):
+        raise _UsageError(f"{self.prog}: error: {message} (see {self.prog} --help)")
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def one_line(text: str) -> str:
+    """A message as one line: terminal colour codes dropped, line breaks and tabs folded into spaces
+    (library messages, e.g. torch's load_state_dict errors, span several lines)."""
+    return " ".join(_ANSI.sub("", text).split())
+
+
 def _load(name: str):
     module, _ = SUBCOMMANDS[name]
     try:
@@ -38,7 +59,7 @@ def _load(name: str):
 
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="polar6d",
         description="polar6d: 6D pose of photometrically challenging objects from polarised light.",
     )
@@ -64,7 +85,16 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         return int(_load(args.command).run(args) or 0)
     except UserError as e:
-        print(f"polar6d: error: {e}", file=sys.stderr)
+        print(f"polar6d: error: {one_line(str(e))}", file=sys.stderr)
+        return 2
+    except _UsageError as e:
+        print(one_line(str(e)), file=sys.stderr)
+        return 2
+    except OSError as e:
+        # the environment refused a file operation (a file where a folder belongs, permissions, a
+        # full disk): the path and the system's reason, not a traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"polar6d: error: {where}{one_line(e.strerror or str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("polar6d: interrupted (rerun the same command to resume)", file=sys.stderr)
