@@ -9,6 +9,7 @@ sha256 in ``dataset.json``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from pathlib import Path
 
@@ -19,6 +20,19 @@ from . import layout
 
 class DatasetError(ValueError):
     """A dataset file exists and decodes but is inconsistent (wrong size, dtype, NaN, bad sha256)."""
+
+
+@contextlib.contextmanager
+def _structure_of(*paths: Path):
+    """Turn the KeyError / TypeError of a JSON that parses but has the wrong layout (a list where a
+    mapping belongs, a missing field) into a DatasetError naming the file."""
+    try:
+        yield
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+        if isinstance(e, DatasetError) or any(str(p) in str(e) for p in paths):
+            raise
+        what = " or ".join(str(p) for p in paths)
+        raise DatasetError(f"{what}: unexpected layout ({type(e).__name__}: {e})") from None
 
 
 class DatasetReader:
@@ -55,8 +69,14 @@ class DatasetReader:
 
     def model_points_mm(self, obj_id: int) -> np.ndarray:
         """All vertices of the model in mm. Shape: (V, 3) float64."""
-        self._check_sha(layout.model_path(self.root, obj_id))
-        return layout.read_model_points_mm(self.root, obj_id)
+        path = layout.model_path(self.root, obj_id)
+        self._check_sha(path)
+        try:
+            return layout.read_model_points_mm(self.root, obj_id)
+        except (ValueError, IndexError, KeyError, TypeError) as e:  # trimesh's errors do not name the file
+            if str(path) in str(e):
+                raise
+            raise DatasetError(f"{path}: not a readable PLY model ({type(e).__name__}: {e})") from None
 
     def splits(self) -> list[str]:
         """Folders holding scene folders (``000000``, ...); models/, preview/ etc. are not splits."""
@@ -85,17 +105,21 @@ class DatasetReader:
     # ------------------------------------------------------------------------------------ scenes
     @functools.lru_cache(maxsize=64)  # noqa: B019
     def _scene_camera(self, split: str, scene_id: int) -> dict[int, dict]:
-        self._check_sha(layout.scene_dir(self.root, split, scene_id) / "scene_camera.json")
-        return layout.read_scene_camera(self.root, split, scene_id)
+        path = layout.scene_dir(self.root, split, scene_id) / "scene_camera.json"
+        self._check_sha(path)
+        with _structure_of(path):
+            return layout.read_scene_camera(self.root, split, scene_id)
 
     @functools.lru_cache(maxsize=64)  # noqa: B019
     def _scene_gt(self, split: str, scene_id: int) -> tuple[dict, dict]:
         d = layout.scene_dir(self.root, split, scene_id)
         self._check_sha(d / "scene_gt.json")
         self._check_sha(d / "scene_gt_info.json")
-        return layout.read_scene_gt(self.root, split, scene_id), layout.read_scene_gt_info(
-            self.root, split, scene_id
-        )
+        with _structure_of(d / "scene_gt.json"):
+            gts = layout.read_scene_gt(self.root, split, scene_id)
+        with _structure_of(d / "scene_gt_info.json"):
+            infos = layout.read_scene_gt_info(self.root, split, scene_id)
+        return gts, infos
 
     def camera(self, split: str, scene_id: int, im_id: int) -> dict:
         """dict(K (3, 3) float64, width, height, depth_scale) of one frame."""
@@ -128,20 +152,21 @@ class DatasetReader:
                 f"{path / 'scene_gt_info.json'}: entries for im_id {im_id} do not match scene_gt"
             )
         out = []
-        for gt_id, (g, i) in enumerate(zip(gts[im_id], info)):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = g["cam_R_m2c"], g["cam_t_m2c"]
-            out.append(
-                {
-                    "gt_id": gt_id,
-                    "obj_id": int(g["obj_id"]),
-                    "T_cam_obj_mm": T,
-                    "bbox_obj": list(i["bbox_obj"]),
-                    "bbox_visib": list(i["bbox_visib"]),
-                    "visib_fract": float(i["visib_fract"]),
-                    "px_count_visib": int(i["px_count_visib"]),
-                }
-            )
+        with _structure_of(path / "scene_gt.json", path / "scene_gt_info.json"):
+            for gt_id, (g, i) in enumerate(zip(gts[im_id], info)):
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = g["cam_R_m2c"], g["cam_t_m2c"]
+                out.append(
+                    {
+                        "gt_id": gt_id,
+                        "obj_id": int(g["obj_id"]),
+                        "T_cam_obj_mm": T,
+                        "bbox_obj": list(i["bbox_obj"]),
+                        "bbox_visib": list(i["bbox_visib"]),
+                        "visib_fract": float(i["visib_fract"]),
+                        "px_count_visib": int(i["px_count_visib"]),
+                    }
+                )
         return out
 
     # ------------------------------------------------------------------------------------ images
