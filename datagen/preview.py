@@ -126,6 +126,8 @@ def write_previews(
     if max_frames is not None:
         frames = frames[:max_frames]
     out = Path(out) if out is not None else Path(root) / PREVIEW_DIR
+    if not frames:
+        return []  # nothing to write: not even the folder
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder (--out)")
     # all or nothing: sheets go to a hidden folder inside ``out`` and move into place only when every
