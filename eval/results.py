@@ -108,7 +108,8 @@ def parse_bop_line(line: str) -> PoseEstimate:
 
 def read_bop_results(path: str | Path) -> list[PoseEstimate]:
     """Read a BOP results CSV. The header line is optional (skipped if line 1 contains it, as
-    bop_toolkit does); blank lines are skipped. Raises ``ResultsError`` naming the file and line.
+    bop_toolkit does); blank lines are skipped; an empty file is refused. Raises ``ResultsError``
+    naming the file and line.
     """
     path = Path(path)
     if not path.is_file():
@@ -117,6 +118,8 @@ def read_bop_results(path: str | Path) -> list[PoseEstimate]:
         text = path.read_text()
     except UnicodeDecodeError as e:
         raise ResultsError(f"{path}: not a text file ({e})") from e
+    if not text.strip():  # even a run with no estimates writes the header: an empty file is a failed write
+        raise ResultsError(f"{path}: empty file (not even the header line {BOP_HEADER})")
     out: list[PoseEstimate] = []
     for line_no, line in enumerate(text.splitlines(), start=1):
         if not line.strip() or (line_no == 1 and BOP_HEADER in line):
