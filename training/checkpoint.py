@@ -74,7 +74,22 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     for key in ("config", "model", "step"):
         if key not in state:
             raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
+    _check_config(path, state["config"])
     return state
+
+
+def _check_config(path: Path, config: Any) -> None:
+    """The stored config must rebuild (``config.from_dict``): a damaged one is named here, with the
+    file, instead of failing later as a TypeError deep inside the model code."""
+    from .config import ConfigError, from_dict
+
+    sections = config.items() if isinstance(config, dict) else ()
+    if not isinstance(config, dict) or not all(isinstance(v, dict) for k, v in sections if k != "preset"):
+        raise CheckpointError(f"{path}: checkpoint config is not a mapping of sections")
+    try:
+        from_dict(config)
+    except (ConfigError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: checkpoint config: {e}") from None
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
