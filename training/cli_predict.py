@@ -36,6 +36,8 @@ def run(args) -> int:
 
     if args.batch_size < 1:
         raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
+    if args.workers < 0:
+        raise UserError(f"--workers: must be >= 0, got {args.workers}")
     if args.device == "cuda":
         import torch
 
