@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
+import io
 import os
 import sys
 import tempfile
@@ -55,44 +56,48 @@ class _Captured:
 _NATIVE_LOCK = threading.Lock()
 
 
-def _write_fd(fd: int, text: str) -> None:
-    with contextlib.suppress(OSError):
-        os.write(fd, text.encode(errors="replace"))
-
-
 @contextlib.contextmanager
 def _native_output_captured() -> Iterator[_Captured]:
-    """Point file descriptors 1 and 2 at an anonymous file while the block runs; ``.text`` after it.
+    """Capture what OpenEXR prints while the block runs: ``.text`` after it.
 
-    OpenEXR's C/C++ code prints its diagnostics straight to fd 1 and fd 2 (not through Python), so
-    a corrupt file would put several library lines before polar6d's own one-line error. The lock
-    keeps two threads from swapping the descriptors under each other. Where the descriptors cannot
-    be duplicated (closed stdio), the block runs uncaptured.
+    OpenEXR's C code prints its diagnostics straight to file descriptor 2 and its Python binding
+    prints a warning through ``sys.stdout``, so a corrupt file would put several library lines
+    around polar6d's own one-line error. Both routes go to a capture here: fds 1 and 2 point at an
+    anonymous file and ``sys.stdout`` / ``sys.stderr`` at a buffer. The lock keeps two threads from
+    swapping the descriptors under each other. Where the descriptors cannot be duplicated (closed
+    stdio), only the Python streams are captured.
     """
     out = _Captured()
-    with _NATIVE_LOCK:
+    py_text = io.StringIO()
+    with _NATIVE_LOCK, contextlib.ExitStack() as stack:
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()
+        stack.enter_context(contextlib.redirect_stdout(py_text))
+        stack.enter_context(contextlib.redirect_stderr(py_text))
         try:
             saved = (os.dup(1), os.dup(2))
         except OSError:
-            yield out
-            return
-        buf = tempfile.TemporaryFile()  # unlinked at once: nothing is left in $TMPDIR
+            saved = None
+        buf = tempfile.TemporaryFile() if saved else None  # unlinked at once: nothing left in $TMPDIR
         try:
-            os.dup2(buf.fileno(), 1)
-            os.dup2(buf.fileno(), 2)
+            if buf is not None:
+                os.dup2(buf.fileno(), 1)
+                os.dup2(buf.fileno(), 2)
             yield out
         finally:
-            _flush_c_stdio()  # C stdio buffers must drain into the capture, not into the real fd later
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
-            buf.seek(0)
-            out.text = buf.read().decode(errors="replace")
-            buf.close()
+            native = ""
+            if buf is not None:
+                _flush_c_stdio()  # C stdio buffers must drain into the capture, not into the real fd later
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
+                buf.seek(0)
+                native = buf.read().decode(errors="replace")
+                buf.close()
+            if saved:
+                os.close(saved[0])
+                os.close(saved[1])
+            out.text = native + py_text.getvalue()
 
 
 @functools.cache
@@ -197,7 +202,7 @@ def read_exr(path: str | os.PathLike, channels: Iterable[str] | None = None) -> 
         why = ours[-1] if ours else str(failure)
         raise ExrError(f"{path}: not a readable EXR (truncated or corrupt?): {why}") from failure
     if native.text:
-        _write_fd(2, native.text)  # a successful read's warnings are the user's to see
+        sys.stderr.write(native.text)  # a successful read's warnings are the user's to see
     if not found:
         raise ExrError(f"{path}: EXR has no channels")
     wanted = list(found) if channels is None else list(channels)

@@ -92,7 +92,7 @@ def test_exr_missing_channel_names_channel_and_file(tmp_path):
 
 
 @pytest.mark.parametrize("cut", [0.5, 0.97, 40 / 1e9])
-def test_truncated_exr_raises_naming_file(tmp_path, cut):
+def test_truncated_exr_raises_naming_file(tmp_path, cut, capfd):
     p = tmp_path / "full.exr"
     write_stokes_exr(p, _stokes(np.random.default_rng(3), H=64, W=64))
     data = p.read_bytes()
@@ -100,9 +100,14 @@ def test_truncated_exr_raises_naming_file(tmp_path, cut):
     bad.write_bytes(data[: max(8, int(len(data) * cut))])
     with pytest.raises(ExrError, match=r"truncated\.exr"):
         read_stokes_exr(bad)
+    # OpenEXR's own lines (C code on fd 2, its binding's warning on sys.stdout) stay in the capture
+    assert capfd.readouterr() == ("", "")
+    print("stdout after")  # and both routes work normally again afterwards
+    os.write(2, b"fd 2 after\n")
+    assert capfd.readouterr() == ("stdout after\n", "fd 2 after\n")
 
 
-def test_garbage_and_missing_exr(tmp_path):
+def test_garbage_and_missing_exr(tmp_path, capfd):
     bad = tmp_path / "garbage.exr"
     bad.write_bytes(np.random.default_rng(4).bytes(4096))
     with pytest.raises(ExrError, match=r"garbage\.exr"):
@@ -114,10 +119,11 @@ def test_garbage_and_missing_exr(tmp_path):
     data = bytearray(p.read_bytes())
     data[len(data) // 2 : len(data) // 2 + 64] = np.random.default_rng(6).bytes(64)
     p.write_bytes(bytes(data))
-    with pytest.raises(ExrError, match=r"corrupt\.exr"):
+    with pytest.raises(ExrError, match=r"corrupt\.exr.*decompress"):  # the library's reason, one line
         read_exr(p)
     with pytest.raises(ExrError, match=r"nope\.exr"):
         read_exr(tmp_path / "nope.exr")
+    assert capfd.readouterr() == ("", "")
 
 
 def test_exr_writer_rejects_bad_input_and_leaves_nothing(tmp_path):
