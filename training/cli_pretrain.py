@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 from .config import PRESETS, ConfigError, LossConfig, ModelConfig, OptimConfig, TrainConfig, field_help
@@ -122,6 +123,28 @@ def build_config(args):
     return resolve(args.preset or "cpu-small", ov)
 
 
+# what a run folder holds (Trainer): an --out with none of these and other files is someone else's folder
+_RUN_ENTRIES = {"config.json", "metrics.jsonl", "checkpoints", "tb", "plots"}
+
+
+def _check_out(out: Path, resume: bool, error: type[Exception]) -> None:
+    """Refuse an --out that is a file, or a non-empty folder that is not a polar6d run."""
+    if out.exists() and not out.is_dir():
+        raise error(f"{out}: --out exists and is not a folder")
+    if not resume and out.is_dir():
+        names = {p.name for p in out.iterdir()}
+        if names and not names & _RUN_ENTRIES:
+            raise error(f"{out}: folder is not empty and holds no polar6d run; choose another --out")
+
+
+def _remove_unfinished(created: list[Path], out: Path) -> None:
+    """Delete the folders this command created, unless a checkpoint made it into them."""
+    ckpts = out / "checkpoints"
+    if not created or (ckpts.is_dir() and any(ckpts.iterdir())):
+        return
+    shutil.rmtree(created[-1], ignore_errors=True)  # the outermost new folder: all of it is ours
+
+
 def run(args) -> int:
     from polar6d.cli import UserError
 
@@ -129,13 +152,18 @@ def run(args) -> int:
     from .losses import NonFiniteLossError
     from .trainer import Trainer
 
+    _check_out(args.out, args.resume, UserError)
+    # folders this run creates: removed again if it fails before its first checkpoint (no partial run)
+    created = [d for d in (args.out, *args.out.parents) if not d.exists()]
     try:
         cfg = build_config(args)
         trainer = Trainer(cfg, args.data, args.out, resume=args.resume, progress=not args.no_progress)
         summary = trainer.fit()
     except (ConfigError, CheckpointError, NonFiniteLossError, FileNotFoundError) as e:
+        _remove_unfinished(created, args.out)
         raise UserError(str(e)) from e
     except ValueError as e:  # dataset / device problems raised with the field or file named
+        _remove_unfinished(created, args.out)
         raise UserError(str(e)) from e
     finally:
         import torch.distributed as dist
