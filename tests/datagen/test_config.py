@@ -314,6 +314,22 @@ def test_missing_and_invalid_files(tmp_path):
         load_config(bad)
 
 
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("dataset:\n\tname: x\n", r"bad\.yaml:2:1: not valid YAML: found character '\\t'"),
+        ("dataset: {name: x, seed: [1, 2\nobjects: []\n", r"bad\.yaml:2:8: not valid YAML: expected ','"),
+        ("a: 1\nb: 2\na: 3\n", r"bad\.yaml:3:1: not valid YAML: duplicate key 'a'"),
+    ],
+)
+def test_invalid_yaml_is_one_line_with_file_line_column(tmp_path, text, where):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=where) as e:
+        load_config(bad)
+    assert "\n" not in str(e.value)
+
+
 def test_memory_limit_is_configurable():
     d = cfg_with(**{"render.spp": 1024, "render.memory_limit_gb": 0.1})  # 64*48*1024*64 B = 0.19 GiB
     with pytest.raises(ConfigError, match=r"^camera\.resolution: 64x48 at 1024 spp needs ~0\.2 GiB"):

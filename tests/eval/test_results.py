@@ -82,6 +82,41 @@ def test_csv_malformed_line_names_file_and_line(tmp_path, bad, what):
         read_bop_results(path)
 
 
+def _csv_with_R(tmp_path, R) -> object:
+    path = tmp_path / "res.csv"
+    good = "0,1,1,0.9,1 0 0 0 1 0 0 0 1,0 0 500,-1"
+    bad = f"0,2,1,0.9,{' '.join(repr(float(x)) for x in np.asarray(R).reshape(9))},0 0 500,-1"
+    path.write_text("\n".join([BOP_HEADER, good, bad]) + "\n")
+    return path
+
+
+def test_csv_rotation_tolerance(tmp_path):
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    (_, e) = read_bop_results(_csv_with_R(tmp_path, np.round(q, 4)))  # rounded CSVs still pass
+    np.testing.assert_allclose(e.R, q, atol=1e-4)
+    with pytest.raises(ResultsError, match=r"res\.csv:3: R is not a rotation \(det -1\)$"):
+        read_bop_results(_csv_with_R(tmp_path, q @ np.diag([1.0, 1.0, -1.0])))
+    with pytest.raises(
+        ResultsError, match=r"res\.csv:3: R is not a rotation \(det 3\.375, max\|R\^T R - I\| 1\.25\)"
+    ):
+        read_bop_results(_csv_with_R(tmp_path, 1.5 * q))
+    with pytest.raises(
+        ResultsError, match=r"res\.csv:3: R is not a rotation"
+    ):  # 2e-3 off: beyond the tolerance
+        read_bop_results(_csv_with_R(tmp_path, q @ np.diag([1.0, 1.0, 1.002])))
+
+
+def test_csv_empty_file_is_refused_header_only_is_not(tmp_path):
+    path = tmp_path / "res.csv"
+    path.write_text("")
+    with pytest.raises(ResultsError, match=r"res\.csv: empty file"):
+        read_bop_results(path)
+    path.write_text(BOP_HEADER + "\n")
+    assert read_bop_results(path) == []
+
+
 def test_csv_nan_pose_is_accepted_and_missing_file_named(tmp_path):
     path = tmp_path / "res.csv"
     path.write_text("0,1,1,0.9,nan nan nan nan nan nan nan nan nan,0 0 nan,-1\n")
