@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -235,6 +236,10 @@ def read_roi_npz(path: str | Path) -> RoiPredictions:
     path = Path(path)
     if not path.is_file():
         raise ResultsError(f"{path}: ROI file not found")
+    # an .npz is a zip archive; np.load would take anything else for a pickle and suggest loading it
+    # with allow_pickle=True, which runs whatever code the file carries
+    if not zipfile.is_zipfile(path):
+        raise ResultsError(f"{path}: not an .npz file (not a zip archive: empty, truncated or other format)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}

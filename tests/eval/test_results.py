@@ -171,8 +171,13 @@ def test_roi_npz_errors(tmp_path):
     with pytest.raises(ResultsError, match=r"miss_roi\.npz: missing arrays"):
         read_roi_npz(tmp_path / "miss_roi.npz")
     (tmp_path / "corrupt_roi.npz").write_bytes(b"PK\x03\x04garbage")
-    with pytest.raises(ResultsError, match=r"corrupt_roi\.npz: not a readable"):
+    with pytest.raises(ResultsError, match=r"corrupt_roi\.npz: not an \.npz file"):
         read_roi_npz(tmp_path / "corrupt_roi.npz")
+    # random bytes: np.load would call them a pickle and suggest allow_pickle=True; not repeated here
+    (tmp_path / "random_roi.npz").write_bytes(rng.bytes(300))
+    with pytest.raises(ResultsError, match=r"random_roi\.npz: not an \.npz file") as e:
+        read_roi_npz(tmp_path / "random_roi.npz")
+    assert "allow_pickle" not in str(e.value)
 
 
 def test_roi_alignment_check(tmp_path):
