@@ -387,6 +387,11 @@ def _ckpt_wrong_kind(p: Path, marker: Path) -> None:
     torch.save({"conv.weight": torch.zeros(3)}, p)
 
 
+def _ckpt_npz(p: Path, marker: Path) -> None:
+    with open(p, "wb") as f:
+        np.savez(f, a=np.zeros(3))
+
+
 def _ckpt_bad_config(p: Path, marker: Path) -> None:
     from training.checkpoint import save_checkpoint
 
@@ -402,6 +407,7 @@ def _ckpt_bad_config(p: Path, marker: Path) -> None:
         (_ckpt_truncated, "not a torch zip archive"),
         (_ckpt_empty, "not a torch zip archive"),
         (_ckpt_wrong_kind, "not a polar6d teacher checkpoint"),
+        (_ckpt_npz, "not one that torch.save wrote"),
         (_ckpt_bad_config, "checkpoint config"),
     ],
 )

@@ -64,7 +64,13 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         state = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         raise CheckpointError(f"{path}: not a polar6d checkpoint ({_weights_only_reason(e)})") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, TypeError) as e:
+    except RuntimeError as e:
+        if "PytorchStreamReader" in str(e) or "inline_container" in str(e):
+            reason = "a zip archive, but not one that torch.save wrote"  # e.g. an .npz
+        else:
+            reason = _first_line(e)
+        raise CheckpointError(f"{path}: not a polar6d checkpoint ({reason})") from None
+    except (EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, TypeError) as e:
         raise CheckpointError(f"{path}: not a polar6d checkpoint ({_first_line(e)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__
