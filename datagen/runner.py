@@ -241,12 +241,24 @@ def _raise_exit(signum, frame):
     raise SystemExit(128 + signum)
 
 
-def _die_with_parent() -> None:
-    if sys.platform.startswith("linux"):
-        import ctypes
+def _die_with_parent(poll_s: float = 0.5) -> None:
+    """Exit when the parent process dies (no orphan keeps writing after a SIGKILL of ``generate``).
 
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    A watchdog thread, not prctl(PR_SET_PDEATHSIG): Linux sends that signal when the parent *thread*
+    exits, and the pool's replacement workers are started by its worker-handler thread, which ends at
+    pool.close() - they were killed inside the task queue's lock, and the pool's finaliser then waited
+    for that lock for good (generate hung after its last frame).
+    """
+    import threading
+
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(128 + signal.SIGKILL)
+
+    threading.Thread(target=watch, name="polar6d-parent-watch", daemon=True).start()
 
 
 def _validate_due(job: _Job, im_id: int) -> bool:

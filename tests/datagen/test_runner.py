@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -221,3 +222,92 @@ def test_flush_subnormals_matches_drjit_pool():
         dr.set_thread_count(prev)
     assert np.all(pool == 0) and np.all(flushed == 0)
     assert np.all(caller > 0)  # the mismatch the context manager removes
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _survive_then_touch(path: str) -> None:
+    from datagen.runner import _die_with_parent
+
+    _die_with_parent()
+    Path(path + ".ready").write_text("")
+    time.sleep(1.5)  # outlives the thread that started it
+    Path(path).write_text("alive")
+
+
+def test_worker_started_by_a_thread_survives_that_thread(tmp_path):
+    """The pool's replacement workers are started by its handler thread, which ends at pool.close().
+    With prctl(PR_SET_PDEATHSIG) (signalled when the parent *thread* exits) they were killed then,
+    inside the task queue's lock, and generate hung in the pool's finaliser after its last frame."""
+    import multiprocessing as mp
+    import threading
+
+    marker = tmp_path / "alive"
+    procs = []
+
+    def start():
+        p = mp.get_context("spawn").Process(target=_survive_then_touch, args=(str(marker),))
+        p.start()
+        procs.append(p)
+        t0 = time.time()
+        while not Path(str(marker) + ".ready").exists() and time.time() - t0 < 120:
+            time.sleep(0.05)  # the thread ends only once the child is set up, as the pool's does
+
+    t = threading.Thread(target=start)
+    t.start()
+    t.join()  # the starting thread is gone; the parent process lives on
+    procs[0].join(120)
+    assert procs[0].exitcode == 0 and marker.read_text() == "alive"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_workers_exit_when_generate_is_killed(tmp_path):
+    """SIGKILL of the generate process alone (not its group): its workers notice and exit."""
+    import signal
+    import subprocess
+    import sys
+
+    cfg = tiny_config(
+        tmp_path, dataset={"name": "t", "seed": 1, "splits": {"train": {"scenes": 8, "frames_per_scene": 4}}}
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "polar6d", "generate", str(cfg), "--out", str(tmp_path / "ds"), "--workers=2"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[2],
+    )  # fmt: skip
+    try:
+        t0 = time.time()
+        while not (workers := [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)]):
+            assert proc.poll() is None and time.time() - t0 < 120, "no worker started"
+            time.sleep(0.1)
+        time.sleep(2.0)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    t0 = time.time()
+    while any(Path(f"/proc/{w}").exists() and _state(w) != "Z" for w in workers):
+        assert time.time() - t0 < 15, f"workers {workers} outlived their parent"
+        time.sleep(0.2)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "Z"
