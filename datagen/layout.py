@@ -140,7 +140,10 @@ def read_model_points_mm(root: str | Path, obj_id: int) -> np.ndarray:
     p = model_path(root, obj_id)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: model of obj_id {obj_id} not found")
-    mesh = trimesh.load(p, process=False, force="mesh")
+    try:
+        mesh = trimesh.load(p, process=False, force="mesh")
+    except Exception as e:  # trimesh raises many types for corrupt files and does not name the file
+        raise ValueError(f"{p}: not a readable PLY model ({type(e).__name__}: {e})") from None
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if v.size == 0 or not np.all(np.isfinite(v)):
         raise ValueError(f"{p}: empty model or non-finite vertices")

@@ -428,3 +428,25 @@ def test_payload_is_a_real_one(tmp_path):
     marker = tmp_path / "ran"
     pickle.loads(pickle.dumps(_Payload(marker))).close()
     assert marker.exists()
+
+
+def test_evaluate_with_a_truncated_model_names_the_ply(data, tmp_path, capfd):
+    root = copy_dataset(data, tmp_path)
+    csv = tmp_path / "RESULTS.csv"
+    csv.write_text("\n".join(_gt_csv(root)) + "\n")
+    ply = sorted((root / "models").glob("obj_*.ply"))[0]
+    truncate(ply, ply.stat().st_size // 2)
+    js = tmp_path / "scores.json"
+    args = ["evaluate", "--data", root, "--split", "train", "--results", csv, "--json", js, "--no-progress"]
+    line = refused(capfd, args, ply.name)
+    assert "not a readable PLY model" in line and not js.exists()
+
+
+def test_pretrained_path_of_random_bytes_gives_no_unsafe_advice(data, tmp_path, capfd):
+    weights = tmp_path / "W.pth"
+    weights.write_bytes(os.urandom(4096))
+    out = tmp_path / "run"
+    args = ["pretrain", "--data", data, "--preset", "tiny", "--out", out, "--no-progress", "--batch-size", "2"]
+    line = refused(capfd, [*args, "--set", f"model.pretrained_path={weights}"], "W.pth")
+    assert "model.pretrained_path" in line and "not a readable state_dict" in line
+    assert "weights_only" not in line and not out.exists()

@@ -48,30 +48,40 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     atomic_write_with(path, lambda tmp: torch.save(state, tmp), suffix=".tmp")
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load with weights_only=True; any failure becomes a CheckpointError naming the file."""
+def load_weights_only(
+    path: str | Path, what: str = "a polar6d checkpoint", map_location: str | torch.device = "cpu"
+) -> Any:
+    """``torch.load(path, weights_only=True)``; any failure is a one-line CheckpointError
+    ``PATH: not WHAT (reason)`` — never torch's advice to retry with weights_only=False."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
+        raise CheckpointError(f"{path}: no such file")
     # torch.save writes a zip archive; anything else (empty, truncated: the central directory is at the
     # end, random bytes, another format) is refused before torch tries it as a legacy pickle
     if not zipfile.is_zipfile(path):
         raise CheckpointError(
-            f"{path}: not a polar6d checkpoint "
-            "(not a torch zip archive: empty, truncated, corrupt or another format)"
+            f"{path}: not {what} (not a torch zip archive: empty, truncated, corrupt or another format)"
         )
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: not a polar6d checkpoint ({_weights_only_reason(e)})") from None
+        raise CheckpointError(f"{path}: not {what} ({_weights_only_reason(e)})") from None
     except RuntimeError as e:
         if "PytorchStreamReader" in str(e) or "inline_container" in str(e):
             reason = "a zip archive, but not one that torch.save wrote"  # e.g. an .npz
         else:
             reason = _first_line(e)
-        raise CheckpointError(f"{path}: not a polar6d checkpoint ({reason})") from None
+        raise CheckpointError(f"{path}: not {what} ({reason})") from None
     except (EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, TypeError) as e:
-        raise CheckpointError(f"{path}: not a polar6d checkpoint ({_first_line(e)})") from None
+        raise CheckpointError(f"{path}: not {what} ({_first_line(e)})") from None
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load with weights_only=True; any failure becomes a CheckpointError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    state = load_weights_only(path, "a polar6d checkpoint", map_location)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(

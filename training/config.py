@@ -298,7 +298,7 @@ def resolve(preset: str, overrides: dict[str, Any] | None = None) -> PretrainCon
             raise ConfigError(f"{key}: unknown config key")
         cur = getattr(sub, name)
         if cur is not None and value is not None and not _same_kind(cur, value):
-            raise ConfigError(f"{key}: expected a {type(cur).__name__}, got {value!r}")
+            raise ConfigError(f"{key}: expected {type(cur).__name__}, got {value!r}")
         setattr(sub, name, tuple(value) if isinstance(cur, tuple) else value)
     return cfg.validate()
 

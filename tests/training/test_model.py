@@ -129,7 +129,7 @@ def test_config_validation_and_round_trip():
         resolve("tiny", {"model.output_size": 16})
     with pytest.raises(ConfigError, match="train.nope"):
         resolve("tiny", {"train.nope": 1})
-    with pytest.raises(ConfigError, match="model.stages: expected a int"):
+    with pytest.raises(ConfigError, match="model.stages: expected int"):
         resolve("tiny", {"model.stages": "3"})
     assert resolve("tiny", {"optim.milestones": [0.5]}).optim.milestones == (0.5,)
     with pytest.raises(ConfigError, match="preset"):

@@ -28,8 +28,6 @@ from its random init.)
 from __future__ import annotations
 
 import math
-import pickle
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..checkpoint import CheckpointError, load_weights_only
 from ..config import _groups
 
 # (repeats, kernel, first stride, expand ratio, out channels) per stage; the stem gives 32 channels
@@ -267,12 +266,9 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
     try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise ValueError(
-            f"model.pretrained_path: {path}: not a readable state_dict ({type(e).__name__}: {first})"
-        ) from None
+        sd = load_weights_only(path, "a readable state_dict")
+    except CheckpointError as e:
+        raise ValueError(f"model.pretrained_path: {e}") from None
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise ValueError(
             f"model.pretrained_path: {path}: not a state_dict "

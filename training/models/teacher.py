@@ -19,6 +19,7 @@ import torch
 import torchvision
 from torch import nn
 
+from ..checkpoint import CheckpointError, load_weights_only
 from ..config import ModelConfig
 from .heads import Decoder, GeometryHead, PatchPnP, conv_block, norm2d
 
@@ -91,9 +92,9 @@ class ResNetEncoder(nn.Module):
         if not path.is_file():
             raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
         try:
-            sd = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise ValueError(f"model.pretrained_path: {path}: not a readable state_dict ({e})") from e
+            sd = load_weights_only(path, "a readable state_dict")
+        except CheckpointError as e:
+            raise ValueError(f"model.pretrained_path: {e}") from None
         own = self.state_dict()
         mapped = {}
         for k, v in sd.items():
