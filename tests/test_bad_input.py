@@ -446,7 +446,8 @@ def test_pretrained_path_of_random_bytes_gives_no_unsafe_advice(data, tmp_path, 
     weights = tmp_path / "W.pth"
     weights.write_bytes(os.urandom(4096))
     out = tmp_path / "run"
-    args = ["pretrain", "--data", data, "--preset", "tiny", "--out", out, "--no-progress", "--batch-size", "2"]
+    args = ["pretrain", "--data", data, "--preset", "tiny", "--out", out, "--no-progress"]
+    args += ["--batch-size", "2"]
     line = refused(capfd, [*args, "--set", f"model.pretrained_path={weights}"], "W.pth")
     assert "model.pretrained_path" in line and "not a readable state_dict" in line
     assert "weights_only" not in line and not out.exists()
