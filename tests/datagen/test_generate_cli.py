@@ -42,6 +42,9 @@ def _start(cfg: Path, out: Path) -> subprocess.Popen:
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,  # its own process group: signals reach the workers too
+        # a suite started in the background (`cmd &`) inherits SIGINT ignored, and Python then installs
+        # no KeyboardInterrupt handler: give the child the default disposition, as a terminal would
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 
