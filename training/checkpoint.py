@@ -76,6 +76,23 @@ def load_weights_only(
         raise CheckpointError(f"{path}: not {what} ({_first_line(e)})") from None
 
 
+def read_pretrained_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """A backbone's local weight file (``model.pretrained_path``): a dict of tensors, loaded weights-only;
+    FileNotFoundError / one-line ValueError naming the key and the file otherwise."""
+    if not path.is_file():
+        raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
+    try:
+        sd = load_weights_only(path, "a readable state_dict")
+    except CheckpointError as e:
+        raise ValueError(f"model.pretrained_path: {e}") from None
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError(
+            f"model.pretrained_path: {path}: not a state_dict "
+            f"(expected a dict of tensors, got {type(sd).__name__})"
+        )
+    return sd
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load with weights_only=True; any failure becomes a CheckpointError naming the file."""
     path = Path(path)

@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..checkpoint import CheckpointError, load_weights_only
+from ..checkpoint import read_pretrained_state_dict
 from ..config import _groups
 
 # (repeats, kernel, first stride, expand ratio, out channels) per stage; the stem gives 32 channels
@@ -180,7 +180,7 @@ class EfficientNetLite0Encoder(nn.Module):
         the file and the first offending keys.
         """
         path = Path(path)
-        sd = _read_state_dict(path)
+        sd = read_pretrained_state_dict(path)
         own = self.state_dict()
         key_map = efficientnet_pytorch_key_map()
         mapped, unused, unknown, shape_bad, bad_names = {}, [], [], [], set()
@@ -260,21 +260,6 @@ def efficientnet_pytorch_key_map() -> dict[str, str]:
             out[f"{src}{conv}.weight"] = f"{dst}{ours}.0.weight"
             out.update({f"{src}{norm}.{p}": f"{dst}{ours}.1.{p}" for p in bn})
     return out
-
-
-def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
-    try:
-        sd = load_weights_only(path, "a readable state_dict")
-    except CheckpointError as e:
-        raise ValueError(f"model.pretrained_path: {e}") from None
-    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise ValueError(
-            f"model.pretrained_path: {path}: not a state_dict "
-            f"(expected a dict of tensors, got {type(sd).__name__})"
-        )
-    return sd
 
 
 def lite0_weights_path() -> Path:

@@ -19,7 +19,7 @@ import torch
 import torchvision
 from torch import nn
 
-from ..checkpoint import CheckpointError, load_weights_only
+from ..checkpoint import read_pretrained_state_dict
 from ..config import ModelConfig
 from .heads import Decoder, GeometryHead, PatchPnP, conv_block, norm2d
 
@@ -88,13 +88,7 @@ class ResNetEncoder(nn.Module):
 
         The first conv's weights are averaged over input channels and tiled (scaled) to ``cin``.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
-        try:
-            sd = load_weights_only(path, "a readable state_dict")
-        except CheckpointError as e:
-            raise ValueError(f"model.pretrained_path: {e}") from None
+        sd = read_pretrained_state_dict(Path(path))
         own = self.state_dict()
         mapped = {}
         for k, v in sd.items():
