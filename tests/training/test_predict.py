@@ -82,22 +82,27 @@ def test_predict_gt_boxes_writes_csv_and_roi_that_eval_reads(trained, tmp_path):
     )
 
 
-def test_predict_with_detections_and_bad_inputs(trained, tmp_path, capsys):
-    root, ckpt = trained
+def _gt_detections(root, score: float) -> list[dict]:
+    """BOP detections of scene 0 of the train split: every visible GT instance's visible box."""
     info = layout.read_scene_gt_info(root, "train", 0)
     gts = layout.read_scene_gt(root, "train", 0)
-    dets = [
+    return [
         {
             "scene_id": 0,
             "image_id": im,
             "category_id": gts[im][k]["obj_id"],
             "bbox": g["bbox_visib"],
-            "score": 0.7,
+            "score": score,
         }
         for im, lst in info.items()
         for k, g in enumerate(lst)
         if g["px_count_visib"] > 0
     ]
+
+
+def test_predict_with_detections_and_bad_inputs(trained, tmp_path, capsys):
+    root, ckpt = trained
+    dets = _gt_detections(root, score=0.7)
     det_path = tmp_path / "dets.json"
     det_path.write_text(json.dumps(dets))
     out = tmp_path / "det.csv"
@@ -146,18 +151,7 @@ def test_predict_with_a_checkpoint_of_some_objects(trained, tmp_path, capsys):
     )
     assert len(est) == n_cyl > 0 and {e.obj_id for e in est} == {OBJ_CYL}
     # detections of the other object are skipped, not an error; an unknown object still is
-    dets = [
-        {
-            "scene_id": 0,
-            "image_id": im,
-            "category_id": gts[im][k]["obj_id"],
-            "bbox": g["bbox_visib"],
-            "score": 1,
-        }
-        for im, lst in gt.items()
-        for k, g in enumerate(lst)
-        if g["px_count_visib"] > 0
-    ]
+    dets = _gt_detections(root, score=1)
     det_path = tmp_path / "dets.json"
     det_path.write_text(json.dumps(dets))
     assert cli_main(base + ["--out", str(tmp_path / "d.csv"), "--detections", str(det_path)]) == 0
