@@ -26,11 +26,13 @@ from typing import Any
 
 import numpy as np
 
+from polar6d.errors import Polar6dError
+
 from .cameras import CAMERA_PRESETS, intrinsics_problem, resize_intrinsics
 from .materials import MATERIAL_PRESETS, MaterialError, resolve_material
 
 
-class ConfigError(ValueError):
+class ConfigError(Polar6dError):
     """A bad scene config; the message starts with the key path (``camera.K: ...``)."""
 
 
