@@ -15,10 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from polar6d.errors import Polar6dError
+
 from . import layout
 
 
-class DatasetError(ValueError):
+class DatasetError(Polar6dError):
     """A dataset file exists and decodes but is inconsistent (wrong size, dtype, NaN, bad sha256)."""
 
 

@@ -55,6 +55,7 @@ from datagen.layout import (
     read_scene_gt_info,
     scene_dir,
 )
+from polar6d.errors import Polar6dError
 
 from . import metrics
 from .results import PoseEstimate, RoiPredictions, resample_nearest
@@ -65,7 +66,7 @@ ERROR_TYPES = ("add", "adds", "ad")
 INSTANCE_ERRORS = (*ERROR_TYPES, "ad_gt_t")
 
 
-class EvalError(ValueError):
+class EvalError(Polar6dError):
     """Inconsistent or missing evaluation input; the message names the file / id."""
 
 

@@ -23,13 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from datagen.layout import atomic_write_bytes
+from polar6d.errors import Polar6dError
 
 BOP_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 ROI_SIZE = 64
 ROI_KEYS = ("scene_id", "im_id", "obj_id", "roi_xyxy", "normals", "mask")
 
 
-class ResultsError(ValueError):
+class ResultsError(Polar6dError):
     """A malformed results file; the message names the file (and the line for CSVs)."""
 
 

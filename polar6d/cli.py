@@ -11,21 +11,20 @@ import importlib
 import re
 import sys
 
-# name -> (module, one-line help)
+from .errors import Polar6dError, UserError
+
+__all__ = ["SUBCOMMANDS", "UserError", "build_parser", "main", "one_line"]
+
+# name -> (module, one-line help); only commands that exist (real-capture ingest and S2P3 fine-tuning
+# are listed here once written, so --help never offers a command that cannot run)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("datagen.cli_generate", "render a dataset (BOP + polarimetric) from a scene config"),
     "preview": ("datagen.preview", "write contact sheets (S0, DoLP, AoLP, normals, NOCS, masks, priors)"),
-    "ingest": ("datagen.ingest", "convert real polarisation captures into the dataset layout"),
     "pretrain": ("training.cli_pretrain", "supervised teacher (PPP-Net) pretraining on synthetic data"),
-    "finetune": ("training.cli_finetune", "self-supervised student fine-tuning on real captures (S2P3)"),
     "evaluate": ("eval.cli", "score a BOP results CSV: ADD, ADD-S, recall, AUC, normal metrics"),
     "predict": ("training.cli_predict", "run a checkpoint on a dataset split and write a BOP results CSV"),
     "demo": ("polar6d.demo", "generate the demo dataset and its previews"),
 }
-
-
-class UserError(Exception):
-    """A problem with the user's input: printed without a traceback, exit code 2."""
 
 
 class _UsageError(Exception):
@@ -84,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 0
         return int(_load(args.command).run(args) or 0)
-    except UserError as e:
+    except Polar6dError as e:  # every input error of every layer, caught here once
         print(f"polar6d: error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except _UsageError as e:

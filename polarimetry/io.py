@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 import OpenEXR
 
+from polar6d.errors import Polar6dError
+
 __all__ = [
     "ExrError",
     "PngError",
@@ -41,11 +43,11 @@ STOKES_CHANNELS: tuple[str, ...] = tuple(f"S{k}.{c}" for k in range(4) for c in 
 VECTOR_CHANNELS: tuple[str, ...] = ("X", "Y", "Z")
 
 
-class ExrError(ValueError):
+class ExrError(Polar6dError):
     """An EXR file is missing, truncated, corrupt, or lacks a requested channel."""
 
 
-class PngError(ValueError):
+class PngError(Polar6dError):
     """A PNG file is missing, truncated or not a decodable image."""
 
 

@@ -1,4 +1,5 @@
-"""DESIGN.md's import rules: no import runs upward (checked on the source, not at run time)."""
+"""The package layering of the README's architecture section: no import runs upward (checked on the
+source, not at run time). ``polar6d.errors`` (the error base class, importing nothing) is open to all."""
 
 import ast
 from pathlib import Path
@@ -8,11 +9,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = {"polarimetry", "datagen", "training", "eval", "polar6d"}
 # package -> project packages it may import (module prefixes)
+EVERYONE = {"polar6d.errors"}
 ALLOWED = {
-    "polarimetry": set(),
-    "datagen": {"polarimetry", "datagen", "polar6d.cli"},
-    "eval": {"polarimetry", "datagen.layout", "datagen.reader", "eval", "polar6d.cli"},
-    "training": {"polarimetry", "datagen.layout", "datagen.reader", "eval", "training", "polar6d.cli"},
+    "polarimetry": EVERYONE,
+    "datagen": EVERYONE | {"polarimetry", "datagen", "polar6d.cli"},
+    "eval": EVERYONE | {"polarimetry", "datagen.layout", "datagen.reader", "eval", "polar6d.cli"},
+    "training": EVERYONE
+    | {"polarimetry", "datagen.layout", "datagen.reader", "eval", "training", "polar6d.cli"},
 }
 
 
@@ -42,6 +45,11 @@ def test_no_upward_imports(package):
             if not any(name == a or name.startswith(a + ".") for a in ALLOWED[package]):
                 bad.append(f"{path.relative_to(ROOT)}:{lineno} imports {name}")
     assert not bad, "\n".join(bad)
+
+
+def test_errors_module_imports_nothing_of_the_project():
+    """Every package may import polar6d.errors, so it must not pull any of them in."""
+    assert list(project_imports(ROOT / "polar6d" / "errors.py")) == []
 
 
 def test_polarimetry_never_imports_pyplot_at_module_level():

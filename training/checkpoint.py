@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from datagen.layout import atomic_write_with
+from polar6d.errors import Polar6dError
 
 FORMAT = "polar6d-teacher-v1"
 # model-config keys that change the architecture: a checkpoint with other values cannot be loaded
@@ -38,7 +39,7 @@ ARCH_KEYS = (
 )
 
 
-class CheckpointError(ValueError):
+class CheckpointError(Polar6dError):
     """A checkpoint file that is missing, corrupt, or does not match the requested model."""
 
 
