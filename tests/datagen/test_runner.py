@@ -237,9 +237,9 @@ def _children(pid: int) -> list[int]:
 
 
 def _survive_then_touch(path: str) -> None:
-    from datagen.runner import _die_with_parent
+    from datagen.worker import die_with_parent
 
-    _die_with_parent()
+    die_with_parent()
     Path(path + ".ready").write_text("")
     time.sleep(1.5)  # outlives the thread that started it
     Path(path).write_text("alive")
