@@ -44,16 +44,7 @@ def eta_map(reader, split: str, scene_id: int, im_id: int, height: int, width: i
 
 def frame_sheet(reader, split: str, scene_id: int, im_id: int) -> np.ndarray:
     """The contact sheet of one frame. Shape: -> (h, w, 3) uint8."""
-    from polarimetry import aolp, dolp, normal_priors
-    from polarimetry.vis import (
-        aolp_to_rgb,
-        contact_sheet,
-        dolp_to_rgb,
-        mask_to_rgb,
-        normals_to_rgb,
-        signed_to_rgb,
-        tonemap_srgb8,
-    )
+    from polarimetry import aolp, dolp, normal_priors, vis
 
     cam = reader.camera(split, scene_id, im_id)
     H, W = cam["height"], cam["width"]
@@ -75,26 +66,26 @@ def frame_sheet(reader, split: str, scene_id: int, im_id: int) -> np.ndarray:
     n_d, n_s1, n_s2, valid = normal_priors(S_sum, eta, cam["K"], return_valid=True)
     priors = [np.where(valid[..., None], n, 0.0) for n in (n_d, n_s1, n_s2)]
     tiles = [
-        ("S0", tonemap_srgb8(S[0])),
-        ("DoLP (0-0.5)", dolp_to_rgb(rho, vmax=0.5)),
-        ("AoLP (DoLP-weighted)", aolp_to_rgb(phi, rho, dolp_max=0.5)),
-        ("S1/S0", signed_to_rgb(s1, vmax=1.0)),
-        ("S2/S0", signed_to_rgb(s2, vmax=1.0)),
+        ("S0", vis.tonemap_srgb8(S[0])),
+        ("DoLP (0-0.5)", vis.dolp_to_rgb(rho, vmax=0.5)),
+        ("AoLP (DoLP-weighted)", vis.aolp_to_rgb(phi, rho, dolp_max=0.5)),
+        ("S1/S0", vis.signed_to_rgb(s1, vmax=1.0)),
+        ("S2/S0", vis.signed_to_rgb(s2, vmax=1.0)),
     ]
     if has_gt:
         nocs = reader.nocs(split, scene_id, im_id)
         tiles += [
-            ("visible masks", mask_to_rgb(labels)),
-            ("GT normals", normals_to_rgb(reader.normals(split, scene_id, im_id))),
+            ("visible masks", vis.mask_to_rgb(labels)),
+            ("GT normals", vis.normals_to_rgb(reader.normals(split, scene_id, im_id))),
             ("NOCS", np.floor(np.clip(nocs, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)),
         ]
     tiles += [
-        ("prior n_d" + ("" if has_gt else " (eta 1.5)"), normals_to_rgb(priors[0])),
-        ("prior n_s1", normals_to_rgb(priors[1])),
-        ("prior n_s2", normals_to_rgb(priors[2])),
+        ("prior n_d" + ("" if has_gt else " (eta 1.5)"), vis.normals_to_rgb(priors[0])),
+        ("prior n_s1", vis.normals_to_rgb(priors[1])),
+        ("prior n_s2", vis.normals_to_rgb(priors[2])),
     ]
     k = max(1, math.ceil(MIN_TILE_WIDTH / W))  # small frames: nearest-neighbour zoom so labels fit
-    return contact_sheet([(name, img.repeat(k, 0).repeat(k, 1)) for name, img in tiles], columns=COLUMNS)
+    return vis.contact_sheet([(name, img.repeat(k, 0).repeat(k, 1)) for name, img in tiles], columns=COLUMNS)
 
 
 def write_previews(
