@@ -11,7 +11,7 @@ import json
 import shutil
 from pathlib import Path
 
-from .config import PRESETS, ConfigError, LossConfig, ModelConfig, OptimConfig, TrainConfig, field_help
+from .config import DEVICES, MODALITIES, PRESETS, SECTIONS, ConfigError, field_help
 
 
 def _obj_ids(text: str) -> list[int]:
@@ -25,7 +25,7 @@ def _obj_ids(text: str) -> list[int]:
     return ids
 
 
-# flag -> (config key, type); help texts come from the config field docstrings
+# flag -> (config key, type); help texts come from the config schema's field descriptions
 _FLAGS = {
     "--objects": ("train.objects", _obj_ids),
     "--modality": ("model.modality", str),
@@ -38,12 +38,11 @@ _FLAGS = {
     "--lr": ("optim.lr", float),
     "--threads": ("train.threads", int),
 }
-_SECTIONS = {"model": ModelConfig, "loss": LossConfig, "optim": OptimConfig, "train": TrainConfig}
 
 
 def _help(key: str) -> str:
     section, name = key.split(".")
-    return field_help(_SECTIONS[section]).get(name, "")
+    return field_help(SECTIONS[section]).get(name, "")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,9 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="config preset (default cpu-small; on --resume: the run's)",
     )
     for flag, (key, typ) in _FLAGS.items():
-        kw = {"choices": ["cpu", "cuda", "auto"]} if flag == "--device" else {}
+        kw = {"choices": list(DEVICES)} if flag == "--device" else {}
         if flag == "--modality":
-            kw = {"choices": ["rgb", "polrgb", "polrgb+phyn"]}
+            kw = {"choices": list(MODALITIES)}
         if flag == "--objects":
             kw = {"metavar": "ID[,ID]"}
         p.add_argument(flag, type=typ, default=None, help=_help(key), **kw)
@@ -77,7 +76,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = "config keys for --set (section.key: help):\n" + "\n".join(
-        f"  {sec}.{name}: {text}" for sec, cls in _SECTIONS.items() for name, text in field_help(cls).items()
+        f"  {sec}.{name}: {text}" for sec, cls in SECTIONS.items() for name, text in field_help(cls).items()
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -95,7 +94,7 @@ def _overrides(args) -> dict:
     for item in args.set:
         key, sep, val = item.partition("=")
         if not sep:
-            raise ConfigError(f"--set {item}: expected SECTION.KEY=VALUE")
+            raise ConfigError("expected SECTION.KEY=VALUE", f"--set {item}")
         try:
             ov[key.strip()] = json.loads(val)
         except json.JSONDecodeError:
@@ -114,12 +113,7 @@ def build_config(args):
         base = to_dict(from_dict(ckpt["config"]))
         if args.preset is not None:
             base["preset"] = args.preset  # a different preset is reported as a mismatch by the trainer
-        for key, v in ov.items():
-            section, _, name = key.partition(".")
-            if section not in base or not isinstance(base[section], dict) or name not in base[section]:
-                raise ConfigError(f"{key}: unknown config key")
-            base[section][name] = v
-        return from_dict(base)
+        return from_dict(base, ov)
     return resolve(args.preset or "cpu-small", ov)
 
 
@@ -147,8 +141,8 @@ def _remove_unfinished(created: list[Path], out: Path) -> None:
 
 def run(args) -> int:
     from polar6d.cli import UserError
+    from polar6d.errors import Polar6dError
 
-    from .checkpoint import CheckpointError
     from .losses import NonFiniteLossError
     from .trainer import Trainer
 
@@ -159,11 +153,12 @@ def run(args) -> int:
         cfg = build_config(args)
         trainer = Trainer(cfg, args.data, args.out, resume=args.resume, progress=not args.no_progress)
         summary = trainer.fit()
-    except (ConfigError, CheckpointError, NonFiniteLossError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, NonFiniteLossError) as e:
         _remove_unfinished(created, args.out)
-        raise UserError(str(e)) from e
-    except ValueError as e:  # dataset / device problems raised with the field or file named
-        _remove_unfinished(created, args.out)
+        if isinstance(e, Polar6dError):
+            raise  # polar6d.cli prints it as it is
+        # the trainer's own checks (batch size vs ranks or samples, a missing split) and a diverged
+        # loss: plain exceptions whose message names the key, the file or the step
         raise UserError(str(e)) from e
     finally:
         import torch.distributed as dist

@@ -160,8 +160,8 @@ class Trainer:
             **ds_kw,
         )
         self.obj_ids = list(self.train_set.obj_ids)
-        cfg.model.num_classes = len(self.obj_ids)
-        self.cfg = cfg.validate()
+        cfg.model.num_classes = len(self.obj_ids)  # validated on assignment
+        self.cfg = cfg
         if self.resume_state is not None:
             check_compatible(last, self.resume_state["config"], to_dict(self.cfg))
             if list(self.resume_state.get("obj_ids", [])) != self.obj_ids:

@@ -36,7 +36,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..checkpoint import read_pretrained_state_dict
-from ..config import _groups
+from ..config import groups_for
 
 # (repeats, kernel, first stride, expand ratio, out channels) per stage; the stem gives 32 channels
 LITE0_STAGES = (
@@ -92,7 +92,7 @@ def block_level(index: int) -> tuple[int, int]:
 
 
 def _norm(kind: str, c: int) -> nn.Module:
-    return nn.BatchNorm2d(c, eps=BN_EPS) if kind == "batch" else nn.GroupNorm(_groups(c), c)
+    return nn.BatchNorm2d(c, eps=BN_EPS) if kind == "batch" else nn.GroupNorm(groups_for(c), c)
 
 
 class SameConv2d(nn.Conv2d):

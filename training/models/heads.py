@@ -12,12 +12,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..config import _groups
+from ..config import groups_for
 
 
 def norm2d(kind: str, c: int) -> nn.Module:
-    """BatchNorm2d or GroupNorm (group count from ``config._groups``)."""
-    return nn.BatchNorm2d(c) if kind == "batch" else nn.GroupNorm(_groups(c), c)
+    """BatchNorm2d or GroupNorm (group count from ``config.groups_for``)."""
+    return nn.BatchNorm2d(c) if kind == "batch" else nn.GroupNorm(groups_for(c), c)
 
 
 def conv_block(cin: int, cout: int, norm: str, stride: int = 1) -> nn.Sequential:
@@ -112,7 +112,10 @@ class PatchPnP(nn.Module):
         super().__init__()
         layers, c = [], in_channels
         for _ in range(3):
-            layers += [nn.Conv2d(c, channels, 3, 2, 1, bias=False), nn.GroupNorm(_groups(channels), channels)]
+            layers += [
+                nn.Conv2d(c, channels, 3, 2, 1, bias=False),
+                nn.GroupNorm(groups_for(channels), channels),
+            ]
             layers += [nn.ReLU(inplace=True)]
             c = channels
         self.convs = nn.Sequential(*layers)

@@ -12,7 +12,6 @@ For ``rgb`` the encoder sees S0 only (no fusion stem); the second encoder exists
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import torch
@@ -196,7 +195,7 @@ def build_model(cfg: ModelConfig, seed: int = 0, load_pretrained: bool = True) -
     ``load_pretrained=False`` skips ``cfg.pretrained_path`` (for a model whose weights come from a
     checkpoint next: the file, or the extra behind ``auto``, need not exist there)."""
     if not load_pretrained and cfg.pretrained_path:
-        cfg = dataclasses.replace(cfg, pretrained_path=None)
+        cfg = cfg.model_copy(update={"pretrained_path": None})
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return PPPNet(cfg)
