@@ -115,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
     from datagen.layout import write_json
     from polar6d.cli import UserError
 
-    from .evaluate import EvalError, evaluate_normals, evaluate_poses
-    from .results import ResultsError, check_roi_alignment, read_bop_results, read_roi_npz, roi_npz_path
+    from .evaluate import evaluate_normals, evaluate_poses
+    from .results import check_roi_alignment, read_bop_results, read_roi_npz, roi_npz_path
     from .tables import normals_table, pose_table
 
     if not (math.isfinite(args.threshold) and args.threshold > 0):
@@ -127,28 +127,25 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--min-visib must be a fraction in [0, 1], got {args.min_visib}")
     symmetric = _parse_ids(args.symmetric)
     progress = not args.no_progress
-    try:
-        estimates = read_bop_results(args.results)
-        roi = None
-        if args.roi is not None:
-            roi_path = roi_npz_path(args.results) if args.roi == "auto" else Path(args.roi)
-            roi = read_roi_npz(roi_path)
-            check_roi_alignment(roi, estimates, roi_path, args.results)
-        result = evaluate_poses(
-            args.data,
-            args.split,
-            estimates,
-            threshold=args.threshold,
-            auc_max_mm=args.auc_max_mm,
-            symmetric_ids=symmetric,
-            source=str(args.results),
-            progress=progress,
-            min_visib=args.min_visib,
-        )
-        if roi is not None:
-            evaluate_normals(args.data, args.split, result, roi, progress=progress)
-    except (ResultsError, EvalError) as e:
-        raise UserError(str(e)) from None
+    estimates = read_bop_results(args.results)
+    roi = None
+    if args.roi is not None:
+        roi_path = roi_npz_path(args.results) if args.roi == "auto" else Path(args.roi)
+        roi = read_roi_npz(roi_path)
+        check_roi_alignment(roi, estimates, roi_path, args.results)
+    result = evaluate_poses(
+        args.data,
+        args.split,
+        estimates,
+        threshold=args.threshold,
+        auc_max_mm=args.auc_max_mm,
+        symmetric_ids=symmetric,
+        source=str(args.results),
+        progress=progress,
+        min_visib=args.min_visib,
+    )
+    if roi is not None:
+        evaluate_normals(args.data, args.split, result, roi, progress=progress)
 
     if result.n_est_ignored:
         print(

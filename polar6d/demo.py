@@ -25,20 +25,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from datagen.preview import write_previews
-    from datagen.runner import GenerateError, generate
+    from datagen.runner import generate
 
-    from .cli import UserError
+    from .errors import UserError
 
     cfg = demo_config_path()
     if not cfg.is_file():
-        raise UserError(f"{cfg}: demo scene config not found (is this a full checkout?)")
+        raise UserError("demo scene config not found (is this a full checkout?)", str(cfg))
     if args.workers is not None and args.workers < 0:
-        raise UserError(f"--workers: expected an integer >= 0, got {args.workers}")
+        raise UserError(f"expected an integer >= 0, got {args.workers}", "--workers")
     out = Path(args.out)
-    try:
-        res = generate(cfg, out, workers=args.workers, progress=not args.no_progress)
-    except GenerateError as e:
-        raise UserError(str(e)) from e
+    res = generate(cfg, out, workers=args.workers, progress=not args.no_progress)
     previews = write_previews(out, progress=not args.no_progress)
     print(f"demo dataset: {out.resolve()} ({res.n_rendered} rendered, {res.n_resumed} resumed)")
     print(f"previews:     {(out / 'preview').resolve()} ({len(previews)} contact sheets)")

@@ -56,40 +56,40 @@ def load_weights_only(
     ``PATH: not WHAT (reason)`` — never torch's advice to retry with weights_only=False."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such file")
+        raise CheckpointError("no such file", str(path))
     # torch.save writes a zip archive; anything else (empty, truncated: the central directory is at the
     # end, random bytes, another format) is refused before torch tries it as a legacy pickle
     if not zipfile.is_zipfile(path):
         raise CheckpointError(
-            f"{path}: not {what} (not a torch zip archive: empty, truncated, corrupt or another format)"
+            f"not {what} (not a torch zip archive: empty, truncated, corrupt or another format)", str(path)
         )
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: not {what} ({_weights_only_reason(e)})") from None
+        raise CheckpointError(f"not {what} ({_weights_only_reason(e)})", str(path)) from None
     except RuntimeError as e:
         if "PytorchStreamReader" in str(e) or "inline_container" in str(e):
             reason = "a zip archive, but not one that torch.save wrote"  # e.g. an .npz
         else:
             reason = _first_line(e)
-        raise CheckpointError(f"{path}: not {what} ({reason})") from None
+        raise CheckpointError(f"not {what} ({reason})", str(path)) from None
     except (EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, TypeError) as e:
-        raise CheckpointError(f"{path}: not {what} ({_first_line(e)})") from None
+        raise CheckpointError(f"not {what} ({_first_line(e)})", str(path)) from None
 
 
 def read_pretrained_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """A backbone's local weight file (``model.pretrained_path``): a dict of tensors, loaded weights-only;
-    FileNotFoundError / one-line ValueError naming the key and the file otherwise."""
+    FileNotFoundError / CheckpointError naming the key and the file otherwise."""
     if not path.is_file():
         raise FileNotFoundError(f"model.pretrained_path: {path}: no such file")
     try:
         sd = load_weights_only(path, "a readable state_dict")
     except CheckpointError as e:
-        raise ValueError(f"model.pretrained_path: {e}") from None
+        raise CheckpointError(str(e), "model.pretrained_path") from None
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise ValueError(
-            f"model.pretrained_path: {path}: not a state_dict "
-            f"(expected a dict of tensors, got {type(sd).__name__})"
+        raise CheckpointError(
+            f"{path}: not a state_dict (expected a dict of tensors, got {type(sd).__name__})",
+            "model.pretrained_path",
         )
     return sd
 
@@ -98,16 +98,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     """Load with weights_only=True; any failure becomes a CheckpointError naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
+        raise CheckpointError("checkpoint not found", str(path))
     state = load_weights_only(path, "a polar6d checkpoint", map_location)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(
-            f"{path}: not a polar6d teacher checkpoint (format {got!r}, expected {FORMAT!r})"
+            f"not a polar6d teacher checkpoint (format {got!r}, expected {FORMAT!r})", str(path)
         )
     for key in ("config", "model", "step"):
         if key not in state:
-            raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
+            raise CheckpointError(f"checkpoint lacks '{key}'", str(path))
     _check_config(path, state["config"])
     return state
 
@@ -119,11 +119,11 @@ def _check_config(path: Path, config: Any) -> None:
 
     sections = config.items() if isinstance(config, dict) else ()
     if not isinstance(config, dict) or not all(isinstance(v, dict) for k, v in sections if k != "preset"):
-        raise CheckpointError(f"{path}: checkpoint config is not a mapping of sections")
+        raise CheckpointError("checkpoint config is not a mapping of sections", str(path))
     try:
         from_dict(config)
-    except (ConfigError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: checkpoint config: {e}") from None
+    except ConfigError as e:
+        raise CheckpointError(f"checkpoint config: {e}", str(path)) from None
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
@@ -164,7 +164,7 @@ def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:
         if cm.get(k) != m.get(k):
             diffs.append(f"model.{k}: checkpoint {cm.get(k)!r} vs requested {m.get(k)!r}")
     if diffs:
-        raise CheckpointError(f"{path}: checkpoint does not match the requested model: " + "; ".join(diffs))
+        raise CheckpointError("checkpoint does not match the requested model: " + "; ".join(diffs), str(path))
 
 
 def rng_state() -> dict[str, Any]:

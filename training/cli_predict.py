@@ -29,35 +29,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from polar6d.cli import UserError
+    from polar6d.errors import Polar6dError
 
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
     from .predict import predict
 
     if args.batch_size < 1:
-        raise UserError(f"--batch-size: must be >= 1, got {args.batch_size}")
+        raise UserError(f"must be >= 1, got {args.batch_size}", "--batch-size")
     if args.workers < 0:
-        raise UserError(f"--workers: must be >= 0, got {args.workers}")
+        raise UserError(f"must be >= 0, got {args.workers}", "--workers")
     if args.device == "cuda":
         import torch
 
         if not torch.cuda.is_available():
-            raise UserError("--device cuda: no GPU is available")
+            raise UserError("no GPU is available", "--device cuda")
     if not (args.data / args.split).is_dir():
-        raise UserError(f"{args.data / args.split}: split '{args.split}' not found")
+        raise UserError(f"split '{args.split}' not found", str(args.data / args.split))
+    # these options are predict()'s keyword arguments of the same names
+    opts = {k: getattr(args, k) for k in ("detections", "device", "batch_size", "workers")}
     try:
-        n = predict(
-            args.checkpoint,
-            args.data,
-            args.split,
-            args.out,
-            detections=args.detections,
-            device=args.device,
-            batch_size=args.batch_size,
-            workers=args.workers,
-            progress=not args.no_progress,
-        )
-    except (CheckpointError, ConfigError, FileNotFoundError, ValueError) as e:
+        n = predict(args.checkpoint, args.data, args.split, args.out, progress=not args.no_progress, **opts)
+    except Polar6dError:
+        raise  # printed by polar6d.cli as it is
+    except ValueError as e:  # the data pipeline's plain checks (a detections JSON, the obj_ids)
         raise UserError(str(e)) from e
     print(f"predict: {n} estimates -> {args.out}")
     return 0
