@@ -35,22 +35,44 @@ __all__ = [
 ]
 
 
-def rho_diffuse_from_cos(cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-    """Diffuse DoP from cos(theta) (torch only). Polynomial in cos and sin^2: smooth at theta = 0."""
-    sin2 = (1.0 - cos_t * cos_t).clamp_min(0.0)
+def _rho_diffuse(sin2: torch.Tensor, cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """Diffuse DoP from sin^2(theta) and cos(theta): polynomial in both, smooth at theta = 0."""
     e2 = eta * eta
     num = (eta - 1.0 / eta) ** 2 * sin2
     den = 2.0 + 2.0 * e2 - (eta + 1.0 / eta) ** 2 * sin2 + 4.0 * cos_t * torch.sqrt(e2 - sin2)
     return num / den
 
 
-def rho_specular_from_cos(cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
-    """Specular DoP from cos(theta) (torch only)."""
-    sin2 = (1.0 - cos_t * cos_t).clamp_min(0.0)
+def _rho_specular(sin2: torch.Tensor, cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """Specular DoP from sin^2(theta) and cos(theta)."""
     e2 = eta * eta
     num = 2.0 * sin2 * cos_t * torch.sqrt(e2 - sin2)
     den = e2 - sin2 - e2 * sin2 + 2.0 * sin2 * sin2
     return num / den
+
+
+def rho_diffuse_from_cos(cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """Diffuse DoP from cos(theta) (torch only). Polynomial in cos and sin^2: smooth at theta = 0."""
+    return _rho_diffuse((1.0 - cos_t * cos_t).clamp_min(0.0), cos_t, eta)
+
+
+def rho_specular_from_cos(cos_t: torch.Tensor, eta: torch.Tensor) -> torch.Tensor:
+    """Specular DoP from cos(theta) (torch only)."""
+    return _rho_specular((1.0 - cos_t * cos_t).clamp_min(0.0), cos_t, eta)
+
+
+def _rho_of_theta(rho_core, theta: ArrayLike, eta: ArrayLike):
+    """numpy / torch front of ``_rho_diffuse`` / ``_rho_specular``: checks eta, evaluates at theta.
+
+    sin^2 comes from sin(theta), not from 1 - cos^2: near theta = 0 the latter keeps no relative
+    precision (cos rounds to 1 below theta ~ 1e-8 rad in float64), and the zenith inverse would
+    lose it too.
+    """
+    as_np = not is_torch(theta, eta)
+    t, e = to_torch(theta, eta)
+    check_eta(e)
+    s = torch.sin(t)
+    return from_torch(rho_core(s * s, torch.cos(t), e), as_np)
 
 
 def rho_diffuse(theta: ArrayLike, eta: ArrayLike):
@@ -59,10 +81,7 @@ def rho_diffuse(theta: ArrayLike, eta: ArrayLike):
     Shape:
         theta and eta broadcast together -> their broadcast shape.
     """
-    as_np = not is_torch(theta, eta)
-    t, e = to_torch(theta, eta)
-    check_eta(e)
-    return from_torch(rho_diffuse_from_cos(torch.cos(t), e), as_np)
+    return _rho_of_theta(_rho_diffuse, theta, eta)
 
 
 def rho_specular(theta: ArrayLike, eta: ArrayLike):
@@ -71,10 +90,7 @@ def rho_specular(theta: ArrayLike, eta: ArrayLike):
     Shape:
         theta and eta broadcast together -> their broadcast shape.
     """
-    as_np = not is_torch(theta, eta)
-    t, e = to_torch(theta, eta)
-    check_eta(e)
-    return from_torch(rho_specular_from_cos(torch.cos(t), e), as_np)
+    return _rho_of_theta(_rho_specular, theta, eta)
 
 
 def _rho_diffuse_max(e: torch.Tensor) -> torch.Tensor:
