@@ -1,6 +1,6 @@
 """Linear Stokes parameters from polariser images and back, DoLP and AoLP.
 
-Convention (docs: README "Conventions"): the polariser angle phi is measured from the ray frame's
+Convention (docs/conventions.md, "Polarisation"): the polariser angle phi is measured from the ray frame's
 x axis towards its y axis (image right -> image down on the optical axis) and
 I(phi) = 1/2 (S0 + S1 cos 2phi + S2 sin 2phi); AoLP = 1/2 atan2(S2, S1) mod pi; DoLP = |S12| / S0.
 """
@@ -203,7 +203,8 @@ def aolp(S: ArrayLike, axis: int = 0, *, return_valid: bool = False):
         finite = torch.isfinite(s1) & torch.isfinite(s2)
         s1, s2 = torch.where(finite, s1, 0 * s1), torch.where(finite, s2, 0 * s2)
     half = 0.5 * safe_atan2(s2, s1)  # (-pi/2, pi/2]
-    phi = torch.where(half < 0, half + math.pi, half)  # [0, pi)
+    phi = torch.where(half < 0, half + math.pi, half)  # [0, pi], as -tiny + pi rounds to pi
+    phi = torch.where(phi < math.pi, phi, phi - math.pi)  # [0, pi)
     finite = torch.isfinite(phi)  # atan2 propagates NaN; +-inf give finite angles
     phi = torch.where(finite, phi, torch.zeros_like(phi))
     if return_valid:
