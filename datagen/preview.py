@@ -157,12 +157,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from polar6d.cli import UserError
+    from polar6d.errors import Polar6dError
 
     if args.max_frames is not None and args.max_frames < 1:
-        raise UserError(f"--max: expected an integer >= 1, got {args.max_frames}")
+        raise UserError(f"expected an integer >= 1, got {args.max_frames}", "--max")
     try:
         paths = write_previews(args.dataset, args.split, args.out, args.max_frames, not args.no_progress)
-    except (OSError, ValueError) as e:  # missing / unreadable files, a file in the way of --out
+    except Polar6dError:
+        raise  # printed by polar6d.cli as it is (an unreadable EXR / PNG, an inconsistent dataset file)
+    except (OSError, ValueError) as e:  # missing files, a file in the way of --out
         raise UserError(str(e)) from e
     except KeyError as e:  # str(KeyError) is the repr of its argument: quoted
         raise UserError(str(e.args[0]) if e.args else repr(e)) from e
