@@ -109,15 +109,23 @@ def test_conductor_aolp_is_azimuth_plus_90(tmp_path):
     assert stats["ok"] and stats["aolp_agree_fraction"] > 0.95, stats
 
 
-def test_validate_render_passes_pplastic_and_catches_wrong_normals(tmp_path):
-    bsdf = {
-        "type": "pplastic",
-        "diffuse_reflectance": {"type": "rgb", "value": [0.3, 0.3, 0.3]},
-        "alpha": 0.05,
-    }
-    spec, r = _sphere_render(
-        tmp_path, bsdf, width=48, fov_deg=40.0, centre_cam=(0, 0, 0.15), spp=8, max_depth=4
+def _pplastic_sphere(tmp_path, rgb, *, spp, max_depth, camera=None):
+    """A rough (alpha 0.05) pplastic sphere of diffuse colour ``rgb``, on axis, 48 px at 40 deg."""
+    bsdf = {"type": "pplastic", "diffuse_reflectance": {"type": "rgb", "value": list(rgb)}, "alpha": 0.05}
+    return _sphere_render(
+        tmp_path,
+        bsdf,
+        width=48,
+        fov_deg=40.0,
+        centre_cam=(0, 0, 0.15),
+        spp=spp,
+        max_depth=max_depth,
+        camera=camera,
     )
+
+
+def test_validate_render_passes_pplastic_and_catches_wrong_normals(tmp_path):
+    spec, r = _pplastic_sphere(tmp_path, (0.3, 0.3, 0.3), spp=8, max_depth=4)
     stats = validate_render(r, spec, [1.5], ["pplastic"])
     assert stats["ok"] and stats["aolp_agree_fraction"] > 0.9 and stats["aolp_checked_px"] > 100, stats
     # GT normals rotated 45 deg about the optical axis no longer explain the AoLP
@@ -134,14 +142,7 @@ def test_validate_render_passes_pplastic_and_catches_wrong_normals(tmp_path):
 
 
 def test_saturated_red_pplastic_violates_stokes_in_srgb_not_in_camera_rgb(tmp_path):
-    bsdf = {
-        "type": "pplastic",
-        "diffuse_reflectance": {"type": "rgb", "value": [1.0, 0.0, 0.0]},
-        "alpha": 0.05,
-    }
-    spec, r = _sphere_render(
-        tmp_path, bsdf, width=48, fov_deg=40.0, centre_cam=(0, 0, 0.15), spp=16, max_depth=8, camera="srgb"
-    )
+    spec, r = _pplastic_sphere(tmp_path, (1.0, 0.0, 0.0), spp=16, max_depth=8, camera="srgb")
     m = r.visib_index == 0
     tol = 1e-4 * np.percentile(r.stokes[0][m], 99)
     before = stokes_violation_rate(r.stokes, m, tol)
