@@ -274,15 +274,15 @@ def groups_for(c: int) -> int:
 
 # ------------------------------------------------------------------------------------ error messages
 
-
 _BOUNDS = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}
+# pydantic's strict type errors -> the type named in "expected TYPE, got VALUE"
 _TYPES = {
-    "int": "int",
-    "float": "float",
-    "bool": "bool",
-    "string": "str",
-    "tuple": "tuple",
-    "model": "mapping",
+    "int_type": "int",
+    "float_type": "float",
+    "bool_type": "bool",
+    "string_type": "str",
+    "tuple_type": "tuple",
+    "model_type": "mapping",
 }
 
 
@@ -295,7 +295,6 @@ def _config_error(e: ValidationError, cls: type[_Section] = PretrainConfig) -> C
     if isinstance(cause, ConfigError):  # from a nested section's own __init__: already translated
         return cause
     shown = list(got) if isinstance(got, tuple) else got  # JSON's view: the list the user gave
-    num = lambda x: f"{x:g}" if isinstance(x, float) else str(x)  # noqa: E731
     if isinstance(cause, _Invalid):
         loc, reason = [*loc, cause.field], cause.reason
     elif kind == "extra_forbidden":
@@ -303,9 +302,10 @@ def _config_error(e: ValidationError, cls: type[_Section] = PretrainConfig) -> C
     elif kind == "literal_error":
         reason = f"must be one of {_choices(cls, loc)}, got {got!r}"
     elif kind in _BOUNDS:
-        reason = f"must be {_BOUNDS[kind]} {num(next(iter(ctx.values())))}, got {got!r}"
-    elif kind.endswith("_type") and kind.removesuffix("_type") in _TYPES:
-        reason = f"expected {_TYPES[kind.removesuffix('_type')]}, got {got!r}"
+        bound = next(iter(ctx.values()))  # as declared; ge=0 on a float field reads "0", not "0.0"
+        reason = f"must be {_BOUNDS[kind]} {bound:g}, got {got!r}"
+    elif kind in _TYPES:
+        reason = f"expected {_TYPES[kind]}, got {got!r}"
     elif kind == "too_short" or kind == "missing" and loc and isinstance(loc[-1], int):
         loc = loc[:-1] if kind == "missing" else loc  # a fixed-length tuple given too few items
         reason = f"too few items, got {shown!r}"
