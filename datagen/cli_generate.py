@@ -68,27 +68,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from polar6d.cli import UserError
+    from .runner import generate
 
-    from .runner import GenerateError, generate
-
-    try:
-        res = generate(
-            args.config,
-            args.out,
-            frames=args.frames,
-            workers=args.workers,
-            seed=args.seed,
-            executor=args.executor,
-            ray_address=args.address,
-            render_threads=args.render_threads,
-            validate=args.validate,
-            min_agreement=args.min_agreement,
-            fail_below=False,
-            progress=not args.no_progress,
-        )
-    except GenerateError as e:
-        raise UserError(str(e)) from e
+    # a GenerateError (a Polar6dError) is the CLI's one-line input error
+    res = generate(
+        args.config,
+        args.out,
+        frames=args.frames,
+        workers=args.workers,
+        seed=args.seed,
+        executor=args.executor,
+        ray_address=args.address,
+        render_threads=args.render_threads,
+        validate=args.validate,
+        min_agreement=args.min_agreement,
+        fail_below=False,
+        progress=not args.no_progress,
+    )
     print(
         f"{res.root}: {res.n_rendered} frame(s) rendered, {res.n_resumed} kept from earlier runs"
         + (f", {res.n_redone} redone (missing/corrupt files)" if res.n_redone else "")

@@ -59,6 +59,14 @@ def _wait_for_records(proc: subprocess.Popen, out: Path, n: int = 1, timeout: fl
         time.sleep(0.05)
 
 
+def _interrupt_after_first_frame(cfg: Path, out: Path, sig: int) -> subprocess.Popen:
+    """``generate --workers 1`` into ``out``, sent ``sig`` (to its process group) once a frame is done."""
+    proc = _start(cfg, out)
+    _wait_for_records(proc, out)
+    os.killpg(proc.pid, sig)
+    return proc
+
+
 def test_help_lists_options():
     r = run_cli("generate", "--help")
     assert r.returncode == 0
@@ -92,10 +100,7 @@ def test_other_config_refused(reference, tmp_path):
 def test_sigkill_then_rerun_identical(reference, tmp_path):
     cfg, root = reference
     out = tmp_path / "ds"
-    proc = _start(cfg, out)
-    _wait_for_records(proc, out)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait(30)
+    _interrupt_after_first_frame(cfg, out, signal.SIGKILL).wait(30)
     assert not (out / "dataset.json").exists() and len(_records(out)) < 4  # really interrupted
     r = run_cli("generate", str(cfg), "--out", str(out), "--workers", "1")
     assert r.returncode == 0, r.stderr
@@ -107,9 +112,7 @@ def test_sigkill_then_rerun_identical(reference, tmp_path):
 def test_ctrl_c_keeps_finished_frames(reference, tmp_path):
     cfg, root = reference
     out = tmp_path / "ds"
-    proc = _start(cfg, out)
-    _wait_for_records(proc, out)
-    os.killpg(proc.pid, signal.SIGINT)
+    proc = _interrupt_after_first_frame(cfg, out, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err

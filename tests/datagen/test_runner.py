@@ -6,7 +6,9 @@ The reference is TINY generated once with 2 local workers x 1 render thread.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import pickle
 import shutil
 import time
 from pathlib import Path
@@ -14,8 +16,16 @@ from pathlib import Path
 import pytest
 
 from datagen import layout
-from datagen.runner import RUN_STATE, GenerateError, default_parallelism, generate, remove_temp_files
+from datagen.runner import (
+    RUN_STATE,
+    GenerateError,
+    GenerateOptions,
+    default_parallelism,
+    generate,
+    remove_temp_files,
+)
 from datagen.writer import record_path
+from polar6d.errors import Polar6dError
 
 from .generate_fixtures import TINY, shared_dataset, tiny_config, tree_hashes, write_config
 
@@ -127,6 +137,25 @@ def test_bad_options(reference, tmp_path):
     ]:
         with pytest.raises(GenerateError, match=match):
             generate(cfg, tmp_path / "ds", progress=False, **kw)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_options_checked_once_naming_the_option(tmp_path):
+    """GenerateOptions refuses a bad value when it is made (before the config is read), naming it."""
+    with pytest.raises(GenerateError) as e:
+        GenerateOptions(workers=-1)
+    assert (str(e.value), e.value.key_path) == ("workers: expected an integer >= 0, got -1", "workers")
+    assert isinstance(e.value, Polar6dError)
+    again = pickle.loads(pickle.dumps(e.value))  # crosses process boundaries intact
+    assert type(again) is GenerateError and (again.reason, again.key_path) == (e.value.reason, "workers")
+    with pytest.raises(
+        GenerateError, match=r"^validate: expected one of \('all', 'sample', 'off'\), got 'x'$"
+    ):
+        generate(tmp_path / "missing.yaml", tmp_path / "ds", validate="x")  # before the config is read
+    opts = GenerateOptions(workers=2, render_threads=3)
+    assert opts.parallelism(10) == (2, 3)
+    with pytest.raises(dataclasses.FrozenInstanceError):  # no way around the check
+        opts.workers = -1  # type: ignore[misc]
     assert not (tmp_path / "ds").exists()
 
 
