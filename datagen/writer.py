@@ -4,7 +4,7 @@
 each atomically, then a small JSON *record* (seed, BOP gt / gt_info / camera entries, sha256 of
 every file) as a hidden fragment ``{split}/{scene:06d}/.records/{im_id:06d}.json``. The record is
 written last, so its presence means the frame is complete; workers never write the same file and
-the runner assembles the BOP scene JSONs and ``dataset.json`` from the records.
+``manifest.py`` assembles the BOP scene JSONs and ``dataset.json`` from the records.
 
 Layout additions owned here (hidden, not part of the BOP layout): ``RECORDS_DIR`` and
 ``record_path``. Everything a file holds is a pure function of (FrameSpec, FrameRender, camera
