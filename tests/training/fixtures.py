@@ -7,8 +7,8 @@ linear Stokes synthesised from those normals with the physical model: a diffuse 
 Lambert shading S0 = albedo (0.3 + 0.7 cos theta), DoLP and AoLP from
 ``polarimetry.inverse_model`` (rho_d, aolp_d, eta = the object's prior_eta); unpolarised grey
 background. Files go through the real writers (``datagen.assets.write_models``,
-``datagen.writer.write_frame``) and layout; scene JSONs and dataset.json are assembled from the
-frame records (several splits can be written into one root).
+``datagen.writer.write_frame``) and layout; scene JSONs and camera.json are assembled from the
+frame records by ``datagen.manifest``, dataset.json here (several splits can be written into one root).
 
     make_tiny_dataset(root, n_frames=3, width=64, height=48, seed=0, split="train", with_raw=False,
                       poses=None)
@@ -26,6 +26,7 @@ import trimesh
 
 from datagen import layout
 from datagen.assets import ObjectModel, model_from_mesh, write_models
+from datagen.manifest import write_camera_json, write_scene_jsons
 from datagen.spec import CameraSpec, FrameRender, FrameSpec, InstanceSpec, LightingSpec, RenderSpec
 from datagen.writer import write_frame
 from polarimetry import inverse_model, ray_frames
@@ -200,18 +201,6 @@ def make_tiny_dataset(
         from polarimetry.sensor import CAMERA_PRESETS
 
         sensor = CAMERA_PRESETS["IMX250MYR"]
-    layout.write_json(
-        root / layout.CAMERA,
-        {
-            "fx": K[0, 0],
-            "fy": K[1, 1],
-            "cx": K[0, 2],
-            "cy": K[1, 2],
-            "width": width,
-            "height": height,
-            "depth_scale": layout.DEFAULT_DEPTH_SCALE,
-        },
-    )
     records = []
     for im_id, insts in enumerate(_poses(rng, n_frames) if poses is None else poses):
         index, depth, normals, nocs, amodal = _ray_cast(meshes, insts, K, width, height)
@@ -239,10 +228,9 @@ def make_tiny_dataset(
             T_cam_obj=np.stack([T for _, T in insts]),
         )
         records.append(write_frame(root, split, spec, render, objects_info, sensor_camera=sensor))
-    sdir = layout.scene_dir(root, split, 0)
-    layout.write_json(sdir / "scene_camera.json", {str(r["im_id"]): r["camera"] for r in records})
-    layout.write_json(sdir / "scene_gt.json", {str(r["im_id"]): r["gt"] for r in records})
-    layout.write_json(sdir / "scene_gt_info.json", {str(r["im_id"]): r["gt_info"] for r in records})
+    write_scene_jsons(root, records)  # the generator's own assembly of the BOP scene JSONs
+    if records:
+        write_camera_json(root, records[0]["camera"])
     # merge with an existing manifest, so several splits can be written into one root
     manifest = layout.read_json(root / layout.MANIFEST) if (root / layout.MANIFEST).is_file() else {}
     keep = [f for f in manifest.get("frames", []) if f["split"] != split]
