@@ -12,12 +12,26 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, NamedTuple
 
 import cv2
 import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainValidator,
+    Strict,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from .stokes import intensities_from_stokes, stokes_from_intensities
 
@@ -29,6 +43,8 @@ __all__ = [
     "mosaic",
     "demosaic",
     "CameraModel",
+    "CameraProblem",
+    "camera_dict_problem",
     "CAMERA_PRESETS",
     "simulate_sensor",
     "stokes_from_raw",
@@ -252,8 +268,45 @@ def demosaic(raw: np.ndarray, pattern: str | MosaicPattern) -> np.ndarray:
     return out
 
 
-def _is_real(x: Any) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+def _python_scalar(x: Any) -> Any:
+    """numpy scalars as Python ones (np.float64 already is a float), for the strict number types."""
+    return x.item() if isinstance(x, np.generic) and not isinstance(x, float) else x
+
+
+def _reject(reason: str):
+    raise PydanticCustomError("camera_model", "{reason}", {"reason": reason})
+
+
+def _known_pattern(p: Any) -> str | MosaicPattern:
+    if not isinstance(p, MosaicPattern) and not (isinstance(p, str) and p in PATTERNS):
+        _reject(f"must be one of {sorted(PATTERNS)} or a MosaicPattern")
+    return p
+
+
+def _unit_sign(d: Any) -> int:
+    d = _python_scalar(d)
+    if not isinstance(d, int | float) or isinstance(d, bool) or d not in (1, -1):
+        _reject("must be +1 or -1")
+    return d
+
+
+def _adc_bits(b: int) -> int:
+    if not 1 <= b <= 16:
+        _reject("must be in 1..16 (raw is stored as uint16)")
+    return b
+
+
+# The declared schema of a camera's fields (CameraModel's annotations): finite reals, numpy scalars
+# accepted; pydantic checks it in __post_init__ and the values are kept as given.
+_Real = Annotated[float, BeforeValidator(_python_scalar), Strict(), Field(allow_inf_nan=False)]
+_Int = Annotated[int, BeforeValidator(_python_scalar), Strict()]
+_Bool = Annotated[bool, BeforeValidator(_python_scalar), Strict()]
+_REASONS = {
+    "int_type": "must be an integer",
+    "float_type": "must be a finite number",
+    "finite_number": "must be a finite number",
+    "bool_type": "must be true or false",
+}
 
 
 @dataclass(frozen=True)
@@ -284,7 +337,7 @@ class CameraModel:
             axis (the project convention), -1 if the opposite way.
         angle_offset_deg: the true analyser angle is ``angle_direction * nominal + angle_offset_deg``.
         bit_depth: ADC bits (1..16).
-        black_level_dn: DN offset added to every pixel.
+        black_level_dn: DN offset added to every pixel, in [0, 2^bit_depth - 1).
         gain_dn_per_e: DN per electron.
         full_well_e: saturation charge, electrons.
         read_noise_e: standard deviation of the Gaussian read noise, electrons.
@@ -294,47 +347,24 @@ class CameraModel:
         shot_noise: draw Poisson shot noise (False only for idealised cameras).
     """
 
-    pattern: str | MosaicPattern
-    angle_direction: int
-    angle_offset_deg: float
-    bit_depth: int
-    black_level_dn: float
-    gain_dn_per_e: float
-    full_well_e: float
-    read_noise_e: float
-    extinction_ratio: float
-    exposure_e: float
-    shot_noise: bool = True
+    pattern: Annotated[str | MosaicPattern, PlainValidator(_known_pattern)]
+    angle_direction: Annotated[int, PlainValidator(_unit_sign)]
+    angle_offset_deg: _Real
+    bit_depth: Annotated[_Int, AfterValidator(_adc_bits)]
+    black_level_dn: _Real
+    gain_dn_per_e: Annotated[_Real, Field(gt=0)]
+    full_well_e: Annotated[_Real, Field(gt=0)]
+    read_noise_e: Annotated[_Real, Field(ge=0)]
+    extinction_ratio: Annotated[_Real, Field(gt=1)]
+    exposure_e: Annotated[_Real, Field(gt=0)]
+    shot_noise: _Bool = True
 
     def __post_init__(self):
-        def fail(field: str, msg: str):
-            raise ValueError(f"CameraModel.{field}: {msg}, got {getattr(self, field)!r}")
-
-        if not isinstance(self.pattern, MosaicPattern) and not (
-            isinstance(self.pattern, str) and self.pattern in PATTERNS
-        ):
-            fail("pattern", f"must be one of {sorted(PATTERNS)} or a MosaicPattern")
-        if not _is_real(self.angle_direction) or self.angle_direction not in (1, -1):
-            fail("angle_direction", "must be +1 or -1")
-        if not isinstance(self.bit_depth, (int, np.integer)) or isinstance(self.bit_depth, bool):
-            fail("bit_depth", "must be an integer")
-        if not 1 <= self.bit_depth <= 16:
-            fail("bit_depth", "must be in 1..16 (raw is stored as uint16)")
-        for f in ("angle_offset_deg", "black_level_dn", "gain_dn_per_e", "full_well_e", "read_noise_e",
-                  "extinction_ratio", "exposure_e"):  # fmt: skip
-            if not _is_real(getattr(self, f)) or not math.isfinite(getattr(self, f)):
-                fail(f, "must be a finite number")
-        if not 0 <= self.black_level_dn < self.max_dn:
-            fail("black_level_dn", f"must be in [0, {self.max_dn}) for {self.bit_depth} bits")
-        for f in ("gain_dn_per_e", "full_well_e", "exposure_e"):
-            if getattr(self, f) <= 0:
-                fail(f, "must be > 0")
-        if self.read_noise_e < 0:
-            fail("read_noise_e", "must be >= 0")
-        if self.extinction_ratio <= 1:
-            fail("extinction_ratio", "must be > 1")
-        if not isinstance(self.shot_noise, (bool, np.bool_)):
-            fail("shot_noise", "must be true or false")
+        problem = camera_dict_problem({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        if problem is not None:
+            raise ValueError(
+                f"CameraModel.{problem.field}: {problem.reason}, got {getattr(self, problem.field)!r}"
+            )
         object.__setattr__(self, "angle_direction", int(self.angle_direction))
         object.__setattr__(self, "bit_depth", int(self.bit_depth))
 
@@ -377,16 +407,8 @@ class CameraModel:
         """Inverse of ``to_dict``; unknown or missing keys raise ValueError naming the key."""
         if not isinstance(d, Mapping):
             raise ValueError(f"CameraModel: expected a mapping, got {type(d).__name__}")
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"CameraModel.{unknown[0]}: unknown key (known: {names})")
-        required = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
-        missing = [k for k in required if k not in d]
-        if missing:
-            raise ValueError(f"CameraModel.{missing[0]}: missing")
         kw = dict(d)
-        if isinstance(kw["pattern"], Mapping):
+        if isinstance(kw.get("pattern"), Mapping):
             pd = kw["pattern"]
             extra = sorted(set(pd) - {"name", "angles_deg", "bayer"})
             if extra or "name" not in pd or "angles_deg" not in pd:
@@ -394,7 +416,68 @@ class CameraModel:
                     f"CameraModel.pattern: expected keys name, angles_deg[, bayer], got {sorted(pd)}"
                 )
             kw["pattern"] = MosaicPattern(pd["name"], pd["angles_deg"], pd.get("bayer"))
+        problem = camera_dict_problem(kw)
+        if problem is not None and problem.kind != "value":
+            raise ValueError(f"CameraModel.{problem.field}: {problem.reason}")
         return cls(**kw)
+
+
+class CameraProblem(NamedTuple):
+    """The first problem of a camera dict: the field (the error's location), why, and its kind:
+    ``"unknown"`` (not a field), ``"missing"`` or ``"value"``."""
+
+    field: str
+    reason: str
+    kind: str
+
+
+class _CameraFields(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="after")
+    def _black_level_within_adc(self):
+        max_dn = (1 << self.bit_depth) - 1
+        if not 0 <= self.black_level_dn < max_dn:
+            reason = f"must be in [0, {max_dn}) for {self.bit_depth} bits"
+            raise PydanticCustomError(
+                "camera_model", "{reason}", {"reason": reason, "field": "black_level_dn"}
+            )
+        return self
+
+
+_HINTS = typing.get_type_hints(CameraModel, include_extras=True)
+_CAMERA_FIELDS = create_model(
+    "CameraModelFields",
+    __base__=_CameraFields,
+    **{
+        f.name: (_HINTS[f.name], ... if f.default is dataclasses.MISSING else f.default)
+        for f in dataclasses.fields(CameraModel)
+    },
+)
+_BOUND_WORDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">=")}
+
+
+def camera_dict_problem(d: Mapping[str, Any]) -> CameraProblem | None:
+    """The first problem of ``CameraModel`` fields given as a dict (``pattern`` by name or as a
+    ``MosaicPattern``) against the declared schema, or None if they make a valid camera."""
+    try:
+        _CAMERA_FIELDS.model_validate(dict(d))
+    except ValidationError as e:
+        errors = e.errors()
+    else:
+        return None
+    unknown = sorted(str(err["loc"][0]) for err in errors if err["type"] == "extra_forbidden")
+    if unknown:
+        names = [f.name for f in dataclasses.fields(CameraModel)]
+        return CameraProblem(unknown[0], f"unknown key (known: {names})", "unknown")
+    err = errors[0]
+    field = str(err["loc"][0]) if err["loc"] else err["ctx"]["field"]
+    if err["type"] == "missing":
+        return CameraProblem(field, "missing", "missing")
+    if err["type"] in _BOUND_WORDS:
+        key, word = _BOUND_WORDS[err["type"]]
+        return CameraProblem(field, f"must be {word} {err['ctx'][key]}", "value")
+    return CameraProblem(field, _REASONS.get(err["type"], err["msg"]), "value")
 
 
 _IMX250_COMMON = dict(

@@ -14,7 +14,9 @@ from polarimetry.sensor import (
     MONO_RGB_WEIGHTS,
     PATTERNS,
     CameraModel,
+    CameraProblem,
     MosaicPattern,
+    camera_dict_problem,
     demosaic,
     mosaic,
     simulate_sensor,
@@ -232,6 +234,23 @@ def test_camera_from_dict_unknown_and_missing_keys():
     del d["full_well_e"]
     with pytest.raises(ValueError, match="CameraModel.full_well_e"):
         CameraModel.from_dict(d)
+
+
+def test_camera_dict_problem_names_the_field_from_the_schema():
+    d = CAMERA_PRESETS["IMX250MYR"].to_dict()
+    assert camera_dict_problem(d) is None
+    assert camera_dict_problem({**d, "read_noise_e": -1.0}) == CameraProblem(
+        "read_noise_e", "must be >= 0", "value"
+    )
+    assert camera_dict_problem({**d, "black_level_dn": 4095.0}) == CameraProblem(
+        "black_level_dn", "must be in [0, 4095) for 12 bits", "value"
+    )
+    assert camera_dict_problem({**d, "zz": 1, "iso": 2}).field == "iso"  # sorted: the first unknown key
+    assert camera_dict_problem({k: v for k, v in d.items() if k != "exposure_e"}).kind == "missing"
+    # numpy scalars are numbers; the model keeps the values as given
+    cam = CameraModel.from_dict({**d, "bit_depth": np.int64(10), "read_noise_e": np.float32(2.0)})
+    assert cam.bit_depth == 10 and type(cam.bit_depth) is int and cam.to_dict()["read_noise_e"] == 2.0
+    assert type(CameraModel.from_dict({**d, "read_noise_e": 3}).read_noise_e) is int
 
 
 def test_presets_realistic():
