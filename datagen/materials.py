@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from polar6d.errors import Polar6dError
+
 Range = tuple[float, float]
 RGB = tuple[float, float, float]
 
@@ -101,6 +103,18 @@ def _grey(lo: float, hi: float) -> tuple[RGB, RGB]:
     return ((lo, lo, lo), (hi, hi, hi))
 
 
+def _pplastic(
+    doc: str,
+    roughness: Range,
+    ior: Range,
+    *,
+    rgb: tuple[RGB, RGB] | None = None,
+    hsv: tuple[RGB, RGB] | None = None,
+) -> MaterialPreset:
+    """A polarised plastic preset: GGX roughness and coat IOR ranges, base colour as RGB or HSV range."""
+    return MaterialPreset("pplastic", doc, roughness=roughness, ior=ior, color_rgb=rgb, color_hsv=hsv)
+
+
 MATERIAL_PRESETS: dict[str, MaterialPreset] = {
     # conductors (complex IOR from Mitsuba's spectral tables)
     "polished_aluminium": MaterialPreset("conductor", "polished aluminium (drink can)", "Al", (0.01, 0.04)),
@@ -117,77 +131,34 @@ MATERIAL_PRESETS: dict[str, MaterialPreset] = {
     ),
     "thin_glass": MaterialPreset("thindielectric", "thin glass sheet: DEPOLARISING", ior=(1.5, 1.5)),
     # polarised plastics (specular dielectric coat over a diffuse base)
-    "ceramic": MaterialPreset(
-        "pplastic",
-        "white glazed ceramic (cup)",
-        roughness=(0.02, 0.06),
-        ior=(1.5, 1.5),
-        color_rgb=_grey(0.8, 0.92),
-    ),
-    "ceramic_glazed": MaterialPreset(
-        "pplastic",
+    "ceramic": _pplastic("white glazed ceramic (cup)", (0.02, 0.06), (1.5, 1.5), rgb=_grey(0.8, 0.92)),
+    "ceramic_glazed": _pplastic(
         "coloured glossy glaze (teapot)",
-        roughness=(0.01, 0.04),
-        ior=(1.52, 1.56),
-        color_hsv=((0.0, 0.2, 0.35), (360.0, 0.8, 0.9)),
+        (0.01, 0.04),
+        (1.52, 1.56),
+        hsv=((0.0, 0.2, 0.35), (360.0, 0.8, 0.9)),
     ),
-    "plastic_matte": MaterialPreset(
-        "pplastic",
-        "matte coloured plastic",
-        roughness=(0.25, 0.45),
-        ior=(1.45, 1.55),
-        color_hsv=((0.0, 0.2, 0.2), (360.0, 0.9, 0.9)),
+    "plastic_matte": _pplastic(
+        "matte coloured plastic", (0.25, 0.45), (1.45, 1.55), hsv=((0.0, 0.2, 0.2), (360.0, 0.9, 0.9))
     ),
-    "plastic_glossy": MaterialPreset(
-        "pplastic",
-        "glossy coloured plastic",
-        roughness=(0.02, 0.08),
-        ior=(1.45, 1.55),
-        color_hsv=((0.0, 0.2, 0.2), (360.0, 0.9, 0.9)),
+    "plastic_glossy": _pplastic(
+        "glossy coloured plastic", (0.02, 0.08), (1.45, 1.55), hsv=((0.0, 0.2, 0.2), (360.0, 0.9, 0.9))
     ),
-    "black_plastic": MaterialPreset(
-        "pplastic",
-        "glossy black plastic",
-        roughness=(0.03, 0.10),
-        ior=(1.49, 1.49),
-        color_rgb=_grey(0.01, 0.04),
+    "black_plastic": _pplastic("glossy black plastic", (0.03, 0.10), (1.49, 1.49), rgb=_grey(0.01, 0.04)),
+    "textureless_white": _pplastic(
+        "uniform white, semi-gloss", (0.1, 0.2), (1.5, 1.5), rgb=_grey(0.85, 0.85)
     ),
-    "textureless_white": MaterialPreset(
-        "pplastic",
-        "uniform white, semi-gloss",
-        roughness=(0.1, 0.2),
-        ior=(1.5, 1.5),
-        color_rgb=_grey(0.85, 0.85),
+    "textureless_grey": _pplastic(
+        "uniform mid grey, semi-gloss", (0.1, 0.2), (1.5, 1.5), rgb=_grey(0.4, 0.4)
     ),
-    "textureless_grey": MaterialPreset(
-        "pplastic",
-        "uniform mid grey, semi-gloss",
-        roughness=(0.1, 0.2),
-        ior=(1.5, 1.5),
-        color_rgb=_grey(0.4, 0.4),
-    ),
-    "textureless_black": MaterialPreset(
-        "pplastic",
-        "uniform black, semi-gloss",
-        roughness=(0.1, 0.2),
-        ior=(1.5, 1.5),
-        color_rgb=_grey(0.03, 0.03),
+    "textureless_black": _pplastic(
+        "uniform black, semi-gloss", (0.1, 0.2), (1.5, 1.5), rgb=_grey(0.03, 0.03)
     ),
     # supports and backgrounds
-    "wood": MaterialPreset(
-        "pplastic",
-        "varnished wood (table tops)",
-        roughness=(0.15, 0.35),
-        ior=(1.5, 1.5),
-        color_hsv=((20.0, 0.4, 0.25), (40.0, 0.7, 0.6)),
+    "wood": _pplastic(
+        "varnished wood (table tops)", (0.15, 0.35), (1.5, 1.5), hsv=((20.0, 0.4, 0.25), (40.0, 0.7, 0.6))
     ),
-    "paper_white": MaterialPreset(
-        "pplastic",
-        "white paper / painted wall",
-        roughness=(0.4, 0.6),
-        ior=(1.5, 1.5),
-        color_rgb=_grey(0.7, 0.85),
-    ),
+    "paper_white": _pplastic("white paper / painted wall", (0.4, 0.6), (1.5, 1.5), rgb=_grey(0.7, 0.85)),
     "lambertian": MaterialPreset("diffuse", "ideal diffuse: DEPOLARISING", color_rgb=_grey(0.5, 0.5)),
 }
 
@@ -196,8 +167,14 @@ _IOR_FAMILIES = ("dielectric", "pplastic", "thindielectric")
 _ROUGH_FAMILIES = ("conductor", "dielectric", "pplastic")
 
 
-class MaterialError(ValueError):
-    """A material config that cannot be built; the message starts with the offending key."""
+class MaterialError(Polar6dError):
+    """A material config that cannot be built; ``key_path`` names the offending key (the message
+    starts with it)."""
+
+
+def _key(path: str, key: str) -> str:
+    """``path.key``, or ``key`` alone below an empty path (validation relative to a section)."""
+    return f"{path}.{key}" if path else key
 
 
 @dataclass(frozen=True)
@@ -243,7 +220,8 @@ def _pair(x: Any) -> tuple:
 
 
 def resolve_material(cfg: Any, path: str = "material") -> ResolvedMaterial:
-    """Preset + overrides -> ``ResolvedMaterial``; ``MaterialError`` (message starts with ``path``).
+    """Preset + overrides -> ``ResolvedMaterial``; ``MaterialError`` (key path below ``path``; with
+    ``path=""`` the key paths are relative to the material, as the config schema's checks use them).
 
     ``cfg`` is a ``MaterialConfig`` or a dict with keys ``preset`` and optional ``roughness``, ``ior``,
     ``color`` ({``rgb``: [[r,g,b],[r,g,b]]} or {``hsv``: [[h,s,v],[h,s,v]]}), ``conductor``,
@@ -252,7 +230,9 @@ def resolve_material(cfg: Any, path: str = "material") -> ResolvedMaterial:
     """
     name = _get(cfg, "preset")
     if name not in MATERIAL_PRESETS:
-        raise MaterialError(f"{path}.preset: unknown preset {name!r} (known: {', '.join(MATERIAL_PRESETS)})")
+        raise MaterialError(
+            f"unknown preset {name!r} (known: {', '.join(MATERIAL_PRESETS)})", _key(path, "preset")
+        )
     p = MATERIAL_PRESETS[name]
     fam = p.family
     roughness = _pair(_get(cfg, "roughness")) or (p.roughness if fam in _ROUGH_FAMILIES else None)
@@ -266,7 +246,7 @@ def resolve_material(cfg: Any, path: str = "material") -> ResolvedMaterial:
             rgb = (rgb, rgb) if rgb is not None and not isinstance(rgb[0], tuple) else rgb
             hsv = (hsv, hsv) if hsv is not None and not isinstance(hsv[0], tuple) else hsv
         if (rgb is None) == (hsv is None):
-            raise MaterialError(f"{path}.color: give exactly one of 'rgb' or 'hsv'")
+            raise MaterialError("give exactly one of 'rgb' or 'hsv'", _key(path, "color"))
     for key, given, allowed in (
         ("roughness", _get(cfg, "roughness"), _ROUGH_FAMILIES),
         ("ior", _get(cfg, "ior"), _IOR_FAMILIES),
@@ -274,40 +254,40 @@ def resolve_material(cfg: Any, path: str = "material") -> ResolvedMaterial:
         ("conductor", _get(cfg, "conductor"), ("conductor",)),
     ):
         if given is not None and fam not in allowed:
-            raise MaterialError(f"{path}.{key}: not used by preset {name!r} (a {fam} material)")
+            raise MaterialError(f"not used by preset {name!r} (a {fam} material)", _key(path, key))
     if conductor is not None and conductor not in MITSUBA_CONDUCTORS:
         raise MaterialError(
-            f"{path}.conductor: unknown Mitsuba conductor {conductor!r} "
-            f"(known: {', '.join(MITSUBA_CONDUCTORS)})"
+            f"unknown Mitsuba conductor {conductor!r} (known: {', '.join(MITSUBA_CONDUCTORS)})",
+            _key(path, "conductor"),
         )
     if roughness is not None:
         if not 0.0 <= roughness[0] <= roughness[1] <= ROUGHNESS_MAX:
             raise MaterialError(
-                f"{path}.roughness: need 0 <= lo <= hi <= {ROUGHNESS_MAX}, got {list(roughness)}"
+                f"need 0 <= lo <= hi <= {ROUGHNESS_MAX}, got {list(roughness)}", _key(path, "roughness")
             )
         if fam == "pplastic" and roughness[0] < PPLASTIC_MIN_ROUGHNESS:
             raise MaterialError(
-                f"{path}.roughness: pplastic needs roughness >= {PPLASTIC_MIN_ROUGHNESS}, "
-                f"got {list(roughness)}"
+                f"pplastic needs roughness >= {PPLASTIC_MIN_ROUGHNESS}, got {list(roughness)}",
+                _key(path, "roughness"),
             )
     if ior is not None and not IOR_BOUNDS[0] <= ior[0] <= ior[1] <= IOR_BOUNDS[1]:
         raise MaterialError(
-            f"{path}.ior: need {IOR_BOUNDS[0]} <= lo <= hi <= {IOR_BOUNDS[1]}, got {list(ior)}"
+            f"need {IOR_BOUNDS[0]} <= lo <= hi <= {IOR_BOUNDS[1]}, got {list(ior)}", _key(path, "ior")
         )
     for key, c, hi in (("color.rgb", rgb, (1, 1, 1)), ("color.hsv", hsv, (360, 1, 1))):
         if c is not None and not all(0 <= lo <= h <= m for lo, h, m in zip(c[0], c[1], hi)):
-            raise MaterialError(f"{path}.{key}: need 0 <= lo <= hi <= {list(hi)} per channel, got {c}")
+            raise MaterialError(f"need 0 <= lo <= hi <= {list(hi)} per channel, got {c}", _key(path, key))
     r = ResolvedMaterial(
         name, fam, conductor, roughness, ior, rgb, hsv, bool(_get(cfg, "allow_depolarising", False))
     )
     if not r.polarising:
         msg = (
-            f"{path}: preset {name!r} renders as Mitsuba '{r.mitsuba_type}', which depolarises light "
+            f"preset {name!r} renders as Mitsuba '{r.mitsuba_type}', which depolarises light "
             "silently (the polarisation of these pixels will be wrong)"
         )
         if not r.allow_depolarising:
-            raise MaterialError(msg + "; set allow_depolarising: true to use it anyway")
-        warnings.warn(msg, UserWarning, stacklevel=2)
+            raise MaterialError(msg + "; set allow_depolarising: true to use it anyway", path or None)
+        warnings.warn(f"{path}: {msg}" if path else msg, UserWarning, stacklevel=2)
     return r
 
 
@@ -383,5 +363,5 @@ def material_bsdf(material_cfg: Any, rng: np.random.Generator, path: str = "mate
         info["color"] = color
         bsdf = {"type": "twosided", "bsdf": bsdf}
     else:  # pragma: no cover - FAMILIES is closed
-        raise MaterialError(f"{path}.preset: unsupported family {m.family!r}")
+        raise MaterialError(f"unsupported family {m.family!r}", _key(path, "preset"))
     return bsdf, info
