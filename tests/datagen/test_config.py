@@ -13,6 +13,7 @@ import yaml
 
 from datagen.cameras import CAMERA_PRESETS, resize_intrinsics, scale_K
 from datagen.config import ConfigError, config_hash, load_config, schema_fields, schema_markdown
+from datagen.preflight import preflight
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 BASE = {
@@ -241,8 +242,8 @@ def test_bad_configs_name_the_key(tmp_path):
     cases = _bad_cases(tmp_path)
     assert len(cases) >= 12
     for label, data, expected in cases:
-        with pytest.raises(ConfigError) as e:
-            load_config(data, base_dir=tmp_path)
+        with pytest.raises(ConfigError) as e:  # mesh files and memory: preflight's checks
+            preflight(load_config(data, base_dir=tmp_path))
         assert str(e.value).startswith(expected), f"{label}: got {e.value}"
 
 
@@ -262,7 +263,7 @@ def test_mesh_errors_name_the_file(tmp_path):
             }
         )
         with pytest.raises(ConfigError, match=re.escape(word)):
-            load_config(d)
+            preflight(load_config(d))
 
 
 def test_mesh_paths_relative_to_config_and_units(tmp_path):
@@ -333,8 +334,8 @@ def test_invalid_yaml_is_one_line_with_file_line_column(tmp_path, text, where):
 def test_memory_limit_is_configurable():
     d = cfg_with(**{"render.spp": 1024, "render.memory_limit_gb": 0.1})  # 64*48*1024*64 B = 0.19 GiB
     with pytest.raises(ConfigError, match=r"^camera\.resolution: 64x48 at 1024 spp needs ~0\.2 GiB"):
-        load_config(d)
-    load_config(cfg_with(**{"render.spp": 512, "render.memory_limit_gb": 0.1}))
+        preflight(load_config(d))
+    preflight(load_config(cfg_with(**{"render.spp": 512, "render.memory_limit_gb": 0.1})))
 
 
 def _ray(K, u, v):
