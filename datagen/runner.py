@@ -48,6 +48,8 @@ __all__ = [
 
 @dataclass
 class GenerateResult:
+    """What a ``generate`` run did (frame counts of this run and of the dataset on disk)."""
+
     root: Path
     config_hash: str
     n_planned: int  # frames the config plans
@@ -94,13 +96,13 @@ def generate(
         fail_below=fail_below, progress=progress,
     )  # fmt: skip
     cfg, cfg_hash = _load(config_path, opts.seed)
+    resolved = cfg.resolved()
     sensor = _sensor_camera_dict(cfg)
     root = Path(out_dir)
     plan = plan_run(cfg, root, cfg_hash, opts.frames)
     n_workers, n_threads = opts.parallelism(len(plan.todo))
     # started before the objects are prepared: a local pool's imports overlap that work
     backend = make_executor(opts.executor, n_workers, n_threads, opts.ray_address) if plan.todo else None
-    resolved = cfg.resolved()
     objects, objects_info = _start_dataset(root, config_path, cfg, cfg_hash, resolved, plan, backend)
     job = Job(str(root), cfg, objects, objects_info, sensor, n_threads, opts.validate)
     n_failed, low = _render(backend, job, plan, opts, root)
