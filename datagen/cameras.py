@@ -1,7 +1,7 @@
 """Camera intrinsics presets and the K bookkeeping of binning / resizing.
 
-Pixel convention (OpenCV / BOP, see DESIGN.md): pixel (u, v) is centred at integer coordinates, so
-pixel u covers [u - 0.5, u + 0.5]. Binning by s or scaling by a maps a point x to
+Pixel convention (OpenCV / BOP, docs/conventions.md, "Pixels"): pixel (u, v) is centred at integer
+coordinates, so pixel u covers [u - 0.5, u + 0.5]. Binning by s or scaling by a maps a point x to
 ``(x + 0.5) * a - 0.5`` (a = 1/s); a centre crop by (ox, oy) pixels subtracts the offset. Mitsuba's
 perspective sensor models square pixels without skew, so every K here has fx = fy and K[0, 1] = 0.
 

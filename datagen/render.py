@@ -6,7 +6,8 @@ The one place datagen calls Mitsuba (scene dicts: ``mitsuba_scene.py``). Variant
 
 Stored Stokes (``FrameRender.stokes``, (4, H, W, 3) float32):
 
-* per-ray frame of DESIGN.md: Mitsuba's per-ray Stokes with S2 and S3 negated (its basis has y up);
+* per-ray frame of docs/conventions.md, "Polarisation": Mitsuba's per-ray Stokes with S2 and S3
+  negated (its basis has y up);
 * colour = **camera RGB** of ``polarimetry.spectral.DEFAULT_CAMERA`` ("Nikon 5100 (NPL)"):
   Mitsuba's linear sRGB -> XYZ (exact inverse of its matrix) -> non-negative NNLS-fitted
   XYZ -> camera matrix, white-balanced so sRGB white stays (1, 1, 1). Unlike sRGB, this keeps

@@ -1,8 +1,8 @@
 """Square regions of interest, dynamic zoom-in (DZI), crop+resize and the intrinsics of the crop.
 
-Pixel convention (DESIGN.md): pixel (u, v) is centred at integer coordinates. A square ROI with
-centre (c_x, c_y) and side s (full-image pixels) resampled to out_res x out_res maps full-image
-coordinates to crop coordinates by
+Pixel convention (docs/conventions.md, "Pixels"): pixel (u, v) is centred at integer coordinates.
+A square ROI with centre (c_x, c_y) and side s (full-image pixels) resampled to out_res x out_res
+maps full-image coordinates to crop coordinates by
 
     u_crop = (u - (c_x - s/2)) k - 1/2,   k = out_res / s,
 

@@ -3,7 +3,7 @@
 ``PoseDataset`` reads a dataset through ``datagen.reader.DatasetReader`` and returns, per sample,
 the cropped **linear Stokes** image (inputs are derived later, per batch and on the device, by
 ``training.modalities.assemble_inputs``), the targets at output resolution and the crop / object
-information of TEAM.md's Batch dict. ``collate`` stacks samples into tensors; ``build_loader``
+information listed below. ``collate`` stacks samples into the Batch dict of tensors; ``build_loader``
 gives a DataLoader whose order is a pure function of (seed, epoch) -- also under DDP -- so training
 resumes exactly.
 

@@ -1,9 +1,9 @@
 """Checks on a generated dataset, read from the files only (what a consumer sees).
 
-Layout exactly as DESIGN.md; sha256s in dataset.json; NOCS -> model coordinates -> pose -> K lands
-on its own pixel and on the model surface; depth is the z of that point; normals are the mesh's
-interpolated vertex normals there; masks agree with gt_info; models are in mm with the bounds of
-models_info; AoLP agrees with the GT normals on opaque objects.
+Layout exactly as docs/conventions.md, "Dataset layout"; sha256s in dataset.json; NOCS -> model
+coordinates -> pose -> K lands on its own pixel and on the model surface; depth is the z of that
+point; normals are the mesh's interpolated vertex normals there; masks agree with gt_info; models
+are in mm with the bounds of models_info; AoLP agrees with the GT normals on opaque objects.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def _visible_points(root: Path, split: str, scene: int, im: int):
     return out
 
 
-def test_layout_exactly_as_design(dataset):
+def test_layout_exactly_as_documented(dataset):
     root = dataset
     man = layout.read_json(root / "dataset.json")
     expected = {"dataset.json", "camera.json", "models/models_info.json", "models/objects.json"}

@@ -15,7 +15,8 @@ def wide_K(width, height, fov_deg=100.0):
 
 
 def reference_frames(K, H, W):
-    """Independent per-pixel frames, written from DESIGN.md's definition with explicit components."""
+    """Independent per-pixel frames, written from the definition in docs/conventions.md
+    ("Polarisation") with explicit components."""
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     y = (v - cy) / fy
