@@ -401,11 +401,11 @@ def _ckpt_bad_config(p: Path, marker: Path) -> None:
 @pytest.mark.parametrize(
     "make, expected",
     [
-        (_ckpt_random, "not a torch zip archive"),
+        (_ckpt_random, "not a torch file"),
         (_ckpt_code, "could run code"),
-        (_ckpt_code_legacy, "not a torch zip archive"),
-        (_ckpt_truncated, "not a torch zip archive"),
-        (_ckpt_empty, "not a torch zip archive"),
+        (_ckpt_code_legacy, "could run code"),
+        (_ckpt_truncated, "not a torch file"),
+        (_ckpt_empty, "not a torch file"),
         (_ckpt_wrong_kind, "not a polar6d teacher checkpoint"),
         (_ckpt_npz, "not one that torch.save wrote"),
         (_ckpt_bad_config, "checkpoint config"),

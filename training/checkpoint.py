@@ -49,6 +49,10 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     atomic_write_with(path, lambda tmp: torch.save(state, tmp), suffix=".tmp")
 
 
+# pickle protocol 2, then torch's legacy-format magic number 0x1950a86a20f9469cfc6c as a LONG1
+_LEGACY_MAGIC = b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19"
+
+
 def load_weights_only(
     path: str | Path, what: str = "a polar6d checkpoint", map_location: str | torch.device = "cpu"
 ) -> Any:
@@ -57,12 +61,16 @@ def load_weights_only(
     path = Path(path)
     if not path.is_file():
         raise CheckpointError("no such file", str(path))
-    # torch.save writes a zip archive; anything else (empty, truncated: the central directory is at the
-    # end, random bytes, another format) is refused before torch tries it as a legacy pickle
+    # torch.save writes a zip archive; torch < 1.6 wrote a pickle stream that opens with its magic number
+    # (published ImageNet weights still come that way). Anything else (empty, a truncated zip: the central
+    # directory is at the end, random bytes, another format) is refused before torch guesses at it.
     if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"not {what} (not a torch zip archive: empty, truncated, corrupt or another format)", str(path)
-        )
+        with open(path, "rb") as f:
+            legacy = f.read(len(_LEGACY_MAGIC)) == _LEGACY_MAGIC
+        if not legacy:
+            raise CheckpointError(
+                f"not {what} (not a torch file: empty, truncated, corrupt or another format)", str(path)
+            )
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:

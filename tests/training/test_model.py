@@ -6,6 +6,7 @@ import pytest
 import torch
 import torchvision
 
+from training.checkpoint import CheckpointError, read_pretrained_state_dict
 from training.config import ConfigError, field_help, from_dict, resolve, to_dict
 from training.models import build_model
 from training.models.heads import select_class
@@ -118,6 +119,20 @@ def test_local_pretrained_weights_load(tmp_path):
     torch.testing.assert_close(model.encoder.stem[0].weight, w.expand_as(model.encoder.stem[0].weight))
     with pytest.raises(FileNotFoundError, match="pretrained_path"):
         build_model(resolve("tiny", {"model.pretrained_path": str(tmp_path / "missing.pth")}).model)
+
+
+@pytest.mark.parametrize("zip_format", [True, False], ids=["zip", "legacy"])
+def test_local_pretrained_weights_in_either_torch_format(tmp_path, zip_format):
+    """Published ImageNet weights often come in torch's pre-1.6 (non-zip) format: both load, and a
+    truncated legacy file is a CheckpointError naming the file, not an EOFError traceback."""
+    ref = torchvision.models.resnet18(weights=None).state_dict()
+    path = tmp_path / "r18.pth"
+    torch.save(ref, path, _use_new_zipfile_serialization=zip_format)
+    sd = read_pretrained_state_dict(path)
+    assert sd.keys() == ref.keys() and all(torch.equal(sd[k], ref[k]) for k in ref)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=r"r18\.pth.*not a readable state_dict"):
+        read_pretrained_state_dict(path)
 
 
 def test_config_validation_and_round_trip():
