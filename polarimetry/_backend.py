@@ -102,6 +102,13 @@ def atan2_series(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return torch.where(y < 0, -a, a)
 
 
+def mod_pi(angle: torch.Tensor) -> torch.Tensor:
+    """``angle`` modulo pi, in [0, pi): ``torch.remainder`` alone can return pi itself (-tiny + pi
+    rounds to pi), which an AoLP in [0, pi) must not be."""
+    a = torch.remainder(angle, math.pi)
+    return torch.where(a < math.pi, a, a - math.pi)
+
+
 def safe_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """atan2 whose gradient is 0 (not NaN) at the origin, where the angle is undefined.
 

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._backend import ArrayLike, check_eta, from_torch, is_torch, safe_atan2, to_torch
+from ._backend import ArrayLike, check_eta, from_torch, is_torch, mod_pi, safe_atan2, to_torch
 from .frames import RayFrames, angles_from_normal, frames_for
 from .fresnel import (
     clean_rho_diffuse,
@@ -153,8 +153,8 @@ def inverse_model(
     rho_d = rho_diffuse_from_cos(cos_t, e)
     rho_s = rho_specular_from_cos(cos_t, e)
     alpha = safe_atan2(ny, nx)
-    aolp_d = torch.remainder(alpha, math.pi)
-    aolp_s = torch.remainder(alpha + 0.5 * math.pi, math.pi)
+    aolp_d = mod_pi(alpha)
+    aolp_s = mod_pi(alpha + 0.5 * math.pi)
     res = InverseModel(rho_d, rho_s, aolp_d, aolp_s)
     if return_valid:
         return from_torch((res, valid), as_np)

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ._backend import ArrayLike, _needs_grad, from_torch, is_torch, safe_atan2, safe_sqrt, to_torch
+from ._backend import ArrayLike, _needs_grad, from_torch, is_torch, mod_pi, safe_atan2, safe_sqrt, to_torch
 
 __all__ = [
     "stokes_from_intensities",
@@ -202,9 +202,7 @@ def aolp(S: ArrayLike, axis: int = 0, *, return_valid: bool = False):
     if _needs_grad(St):
         finite = torch.isfinite(s1) & torch.isfinite(s2)
         s1, s2 = torch.where(finite, s1, 0 * s1), torch.where(finite, s2, 0 * s2)
-    half = 0.5 * safe_atan2(s2, s1)  # (-pi/2, pi/2]
-    phi = torch.where(half < 0, half + math.pi, half)  # [0, pi], as -tiny + pi rounds to pi
-    phi = torch.where(phi < math.pi, phi, phi - math.pi)  # [0, pi)
+    phi = mod_pi(0.5 * safe_atan2(s2, s1))
     finite = torch.isfinite(phi)  # atan2 propagates NaN; +-inf give finite angles
     phi = torch.where(finite, phi, torch.zeros_like(phi))
     if return_valid:

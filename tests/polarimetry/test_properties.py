@@ -181,3 +181,23 @@ def test_demosaic_returns_the_sampled_values_at_their_sites(case):
     assert full.shape == images.shape
     back = full[k, rr, cc, ch] if colour else full[k, rr, cc]
     np.testing.assert_array_equal(back, sampled.astype(full.dtype))
+
+
+# ------------------------------------------------------------------------------------ inverse model
+
+
+@SETTINGS
+@given(
+    n=hnp.arrays(np.float64, (3, 3), elements=st.floats(-1.0, 1.0)).filter(
+        lambda a: (np.linalg.norm(a, axis=1) > 1e-3).all()
+    ),
+    eta=st.floats(1.01, 3.0),
+)
+def test_inverse_model_aolp_in_half_open_range(n, eta):
+    """Both AoLPs of the inverse model lie in [0, pi) and differ by pi/2 (modulo pi), for any normal:
+    also where the in-plane angle is -tiny, whose remainder modulo pi rounds to pi itself."""
+    n = np.concatenate([n, [[1.0, -1e-20, -1.0]]])  # the rounding case, found by this test
+    res = pol.inverse_model(n / np.linalg.norm(n, axis=1, keepdims=True), eta)
+    for a in (res.aolp_d, res.aolp_s):
+        assert ((a >= 0) & (a < math.pi)).all()
+    assert np.allclose(_angle_diff(res.aolp_s, res.aolp_d), math.pi / 2, atol=1e-12)
