@@ -20,11 +20,8 @@ def main() -> int:
             {
                 "type": "scene",
                 "integrator": {"type": "stokes", "integrator": {"type": "path", "max_depth": 2}},
-                "sensor": {
-                    "type": "perspective",
-                    "fov": 30,
-                    "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
-                },
+                # a smoke test of the JIT back-end: default field of view and filter
+                "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 16, "height": 16}},
                 "sphere": {"type": "sphere", "center": [0, 0, 4], "bsdf": {"type": "dielectric"}},
                 "light": {"type": "constant"},
             }
