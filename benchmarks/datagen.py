@@ -58,7 +58,7 @@ def bare(config: str, frames: int, work: str) -> float:
 
     cfg = load_config(config)
     objects = prepare_objects(cfg)
-    write_models(work, objects, object_materials(cfg, objects))
+    write_models(work, objects, object_materials(cfg))
     specs = [sample_frame(cfg, objects, Path(work) / "models", *f) for f in plan_frames(cfg)[:frames]]
     threads = len(os.sched_getaffinity(0))
     render_stokes_only(specs[0], threads=threads)  # kernel compilation, as generate's workers get it once

@@ -48,7 +48,7 @@ def write_models(root: Path, cfg, objects: dict) -> dict:
     from .assets import write_models as write_model_files
     from .sampling import object_materials
 
-    write_model_files(root, objects, object_materials(cfg, objects))
+    write_model_files(root, objects, object_materials(cfg))
     return layout.read_objects(root)
 
 

@@ -125,7 +125,7 @@ def prepare_objects(cfg: SceneConfig) -> dict:
     return out
 
 
-def object_materials(cfg: SceneConfig, objects: dict | None = None) -> dict[int, dict]:
+def object_materials(cfg: SceneConfig) -> dict[int, dict]:
     """{obj_id: objects.json material dict} (the material's distribution: type, preset, ranges)."""
     return {o.obj_id: material_info(o.material, f"objects[{i}].material") for i, o in enumerate(cfg.objects)}
 
