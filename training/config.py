@@ -137,6 +137,13 @@ class ModelConfig(_Section):
     pnp_fc: Annotated[tuple[Positive, Positive], BeforeValidator(_tuple)] = Field(
         (1024, 256), description="hidden sizes of the Patch-PnP fully connected layers."
     )
+    pnp_input_grad: float = Field(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        description="scale of the gradient the Patch-PnP's pose losses send back into the NOCS / normal "
+        "maps it reads: 1 = end to end (GDR-Net); 0 = the maps learn from their own losses only.",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> ModelConfig:

@@ -56,6 +56,28 @@ def test_forward_shapes(modality, use_normals):
     assert ((out["nocs"] >= 0) & (out["nocs"] <= 1)).all() and torch.isfinite(out["rot6d"]).all()
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.5])
+def test_pnp_input_grad_scales_the_pose_gradient_into_the_maps(scale):
+    """The pose outputs' gradient reaching the geometry head is ``pnp_input_grad`` times the end-to-end
+    one (0: none), while the pose head's own gradient and every forward value stay the same."""
+    grads, outs = {}, {}
+    for s in (1.0, scale):
+        cfg = resolve("tiny", {"model.modality": "polrgb", "model.num_classes": 2, "model.pnp_input_grad": s})
+        model = build_model(cfg.model, seed=0).double()
+        O = cfg.model.output_size
+        coords2d = torch.rand(B, 2, O, O, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        inputs = {k: v.double() for k, v in _inputs(cfg.model.input_size).items()}
+        out = model(inputs, coords2d, torch.tensor([0, 1, 1]), torch.tensor([[0.1, 0.05, 0.2]] * B).double())
+        (out["rot6d"].sum() + out["site"].sum()).backward()
+        w = model.geometry.out.weight
+        grads[s] = (torch.zeros_like(w) if w.grad is None else w.grad.clone(), model.pnp.fc_rot.weight.grad)
+        outs[s] = out["rot6d"].detach()
+    torch.testing.assert_close(outs[scale], outs[1.0])
+    torch.testing.assert_close(grads[scale][1], grads[1.0][1])  # the pose head learns as before
+    assert grads[1.0][0].abs().max() > 0
+    torch.testing.assert_close(grads[scale][0], scale * grads[1.0][0])
+
+
 @functools.cache
 def _model(modality):
     cfg = resolve("tiny", {"model.modality": modality, "model.num_classes": 2})

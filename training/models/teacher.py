@@ -185,8 +185,18 @@ class PPPNet(nn.Module):
         out = self.geometry(self.decoder(feats), obj_index)
         xyz = (out["nocs"] - 0.5) * extent_m.to(out["nocs"].dtype)[:, :, None, None]
         maps = [xyz, coords2d.to(xyz.dtype)] + ([out["normals"]] if self.cfg.use_normals else [])
-        out["rot6d"], out["site"] = self.pnp(torch.cat(maps, 1), obj_index)
+        pnp_in = scale_grad(torch.cat(maps, 1), self.cfg.pnp_input_grad)
+        out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index)
         return out
+
+
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """``x`` in the forward pass; its gradient times ``scale`` in the backward pass (0: detached)."""
+    if scale == 1.0:
+        return x
+    if scale == 0.0:
+        return x.detach()
+    return x.detach() + scale * (x - x.detach())
 
 
 def build_model(cfg: ModelConfig, seed: int = 0, load_pretrained: bool = True) -> PPPNet:
