@@ -350,6 +350,9 @@ def _cpu_small() -> PretrainConfig:
             norm="group",
             pnp_channels=64,
             pnp_fc=(256, 128),
+            # few steps from scratch: the pose terms' gradient through Patch-PnP slowed the maps down
+            # (119 crops, 400 steps: L_xyz 0.52 end to end vs 0.31 detached, mask BCE 0.23 vs 0.17)
+            pnp_input_grad=0.0,
         ),
         # a small net from scratch and few steps: Adam 1e-3 (PPP-Net's 2e-4 is for ImageNet-initialised
         # ResNet-34s over 200 epochs); at 1e-3, 16 fixed crops overfit in 200 steps

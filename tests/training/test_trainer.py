@@ -223,7 +223,8 @@ def test_objects_subset_and_gradient_norms_are_logged(data, tmp_path, capsys):
     out = tmp_path / "one"
     common = ["pretrain", "--data", str(data), "--out", str(out), "--device", "cpu", "--no-progress"]
     args = common + ["--preset", "tiny", "--batch-size", "2", "--max-steps", "2", "--threads", "1"]
-    assert cli_main(args + ["--objects", "1"]) == 0
+    # end to end, so that the pose terms reach the decoder (tiny, like cpu-small, detaches the PnP input)
+    assert cli_main(args + ["--objects", "1", "--set", "model.pnp_input_grad=1.0"]) == 0
     ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
     assert ckpt["obj_ids"] == [1] and ckpt["config"]["model"]["num_classes"] == 1
     assert ckpt["config"]["train"]["objects"] == [1]
@@ -239,6 +240,10 @@ def test_objects_subset_and_gradient_norms_are_logged(data, tmp_path, capsys):
     ):
         assert rec[k] > 0, k
     assert "grad_pnp_xyz" not in rec  # L_xyz does not reach Patch-PnP
+    detached = tmp_path / "detached"
+    assert cli_main([*common[:4], str(detached), *common[5:], *args[len(common) :], "--objects", "1"]) == 0
+    rec = [r for r in _records(detached) if "loss" in r][-1]
+    assert rec["grad_pnp_rot"] > 0 and rec["grad_dec_xyz"] > 0 and "grad_dec_rot" not in rec
     tr = Trainer(_cfg(**{"train.max_steps": 1, "train.objects": [2]}), data, tmp_path / "two", progress=False)
     assert {s.obj_id for s in tr.train_set.samples} == {2} and tr.obj_ids == [2]
     assert {s.obj_id for s in tr.val_set.samples} == {2}
