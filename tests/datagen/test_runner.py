@@ -323,8 +323,10 @@ def test_workers_exit_when_generate_is_killed(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
     t0 = time.time()
+    # the watchdog needs the GIL, which a worker inside a long C call (scene build, mesh boolean) holds
+    # for seconds on a loaded machine: a generous bound, since an orphan would never exit at all
     while any(Path(f"/proc/{w}").exists() and _state(w) != "Z" for w in workers):
-        assert time.time() - t0 < 15, f"workers {workers} outlived their parent"
+        assert time.time() - t0 < 60, f"workers {workers} outlived their parent"
         time.sleep(0.2)
 
 
