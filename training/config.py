@@ -233,12 +233,12 @@ class TrainConfig(_Section):
         "CPU.",
     )
     seed: int = Field(0, description="seed of model init, data order and augmentation.")
-    log_every: int = Field(10, description="write metrics.jsonl / TensorBoard every N steps.")
+    log_every: int = Field(10, ge=1, description="write metrics.jsonl / TensorBoard every N steps.")
     ckpt_every: int = Field(
-        500, description="write checkpoints/last.pt every N steps (and at the end or on interrupt)."
+        500, ge=1, description="write checkpoints/last.pt every N steps (and at the end or on interrupt)."
     )
     val_every: int = Field(
-        0, description="validate (ADD(-S) recall on the val split) every N steps; 0 = once per epoch."
+        0, ge=0, description="validate (ADD(-S) recall on the val split) every N steps; 0 = once per epoch."
     )
     train_split: str = Field("train", description="dataset split to train on.")
     val_split: str = Field(

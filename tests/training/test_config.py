@@ -51,6 +51,10 @@ def test_a_bad_value_is_a_config_error_with_the_key_path():
         ({"optim.milestones": [0.5, 1.5]}, "optim.milestones[1]: must be < 1, got 1.5"),
         ({"train.objects": []}, "train.objects: too few items, got []"),
         ({"train.max_steps": "x"}, "train.max_steps: expected int, got 'x'"),
+        # a zero interval would divide by zero in the training loop
+        ({"train.log_every": 0}, "train.log_every: must be >= 1, got 0"),
+        ({"train.ckpt_every": 0}, "train.ckpt_every: must be >= 1, got 0"),
+        ({"train.val_every": -1}, "train.val_every: must be >= 0, got -1"),
         ({"train.nope": 1}, "train.nope: unknown config key"),
         ({"nokey": 1}, "nokey: unknown config key"),
         ({"preset": "paper"}, "preset: unknown config key"),
