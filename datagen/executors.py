@@ -15,8 +15,7 @@ from collections.abc import Iterator
 from typing import Protocol
 
 from .worker import FRAMES_PER_WORKER_PROCESS, Job, init_process, init_worker, run_chunk, run_frame, run_task
-
-Frame = tuple[str, int, int]  # (split, scene_id, im_id)
+from .writer import Frame
 
 
 class Executor(Protocol):

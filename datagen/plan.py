@@ -15,11 +15,9 @@ from pathlib import Path
 
 from . import layout
 from .options import GenerateError
-from .writer import STATUS_OK, load_record, record_path, verify_record
+from .writer import STATUS_OK, Frame, load_record, record_path, verify_record
 
 RUN_STATE = ".polar6d-generate.json"
-
-Frame = tuple[str, int, int]  # (split, scene_id, im_id)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from . import layout
-from .writer import failed_record, save_record
+from .writer import Frame, failed_record, save_record
 
 if TYPE_CHECKING:
     from .config import SceneConfig
@@ -76,7 +76,7 @@ def init_worker(job: Job, ignore_sigint: bool = True) -> None:
     _JOB = job
 
 
-def run_task(task: tuple[str, tuple[str, int, int]]) -> dict:
+def run_task(task: tuple[str, Frame]) -> dict:
     """A pool task: (job pickle path, frame); the job is loaded once per worker process."""
     global _JOB, _JOB_FILE, _BUSY
     job_file, frame = task
@@ -93,7 +93,7 @@ def run_task(task: tuple[str, tuple[str, int, int]]) -> dict:
         _BUSY = False
 
 
-def run_chunk(job: Job, frames: list[tuple[str, int, int]]) -> list[dict]:
+def run_chunk(job: Job, frames: list[Frame]) -> list[dict]:
     """A Ray task: set up this process, then run its frames in order."""
     init_worker(job, ignore_sigint=False)
     return [run_frame(f) for f in frames]
@@ -125,7 +125,7 @@ def die_with_parent(poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="polar6d-parent-watch", daemon=True).start()
 
 
-def run_frame(frame: tuple[str, int, int]) -> dict:
+def run_frame(frame: Frame) -> dict:
     """Sample, render, validate and write one frame of this process's job; return its record."""
     from .render import render_frame, validate_render
     from .sampling import SamplingError, sample_frame

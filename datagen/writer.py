@@ -28,6 +28,9 @@ STATUS_OK = "ok"
 STATUS_FAILED = "failed"
 
 
+Frame = tuple[str, int, int]  # one frame of a plan: (split, scene_id, im_id)
+
+
 def record_path(root: str | Path, split: str, scene_id: int, im_id: int) -> Path:
     """The hidden per-frame record written after all of a frame's files."""
     return layout.scene_dir(root, split, scene_id) / RECORDS_DIR / f"{int(im_id):06d}.json"
