@@ -95,7 +95,7 @@ def prepare_objects(cfg: SceneConfig) -> dict:
             try:
                 mesh = load_mesh_file(o.mesh, o.unit)
             except (OSError, ValueError) as e:
-                raise ConfigError(f"objects[{i}].mesh: {e}") from None
+                raise ConfigError(str(e), f"objects[{i}].mesh") from None
             # winding fixed, normals split at creases, bounding-box centre moved to the origin
             model = model_from_mesh(o.name, mesh, prior_eta=float(o.prior_eta))
         sym = (
