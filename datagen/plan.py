@@ -27,6 +27,7 @@ class FramePlan:
     todo: list[Frame]  # selected frames without a verified record
     stale: list[Path]  # records of todo frames whose files are missing or corrupt
     n_resumed: int  # selected frames kept from earlier runs
+    n_failed_kept: int  # of those, frames whose record says they failed (not redone by this run)
 
     def scene_dirs(self, root: Path) -> list[Path]:
         """The scene folders of the selected frames (where interrupted writes may have left temporaries)."""
@@ -36,16 +37,6 @@ class FramePlan:
         """Delete the stale records: their frames are redone, and a record means a complete frame."""
         for p in self.stale:
             p.unlink()
-
-    def n_failed_before(self, root: Path) -> int:
-        """Selected frames not redone in this run whose record says they failed (earlier runs)."""
-        todo = set(self.todo)
-        n = 0
-        for frame in self.selected:
-            if frame not in todo:
-                rec = load_record(root, *frame)
-                n += rec is not None and rec["status"] != STATUS_OK
-        return n
 
 
 def plan_run(cfg, root: Path, config_hash: str, frames: int | None) -> FramePlan:
@@ -58,16 +49,17 @@ def plan_run(cfg, root: Path, config_hash: str, frames: int | None) -> FramePlan
     planned = [(str(s), int(sc), int(im)) for s, sc, im in plan_frames(cfg)]
     selected = planned if frames is None else planned[:frames]
     resuming = check_out_dir(root, config_hash)
-    todo, stale, n_resumed = [], [], 0
+    todo, stale, n_resumed, n_failed_kept = [], [], 0, 0
     for frame in selected:
         rec = load_record(root, *frame) if resuming else None
         if rec is not None and not verify_record(root, rec):
             n_resumed += 1
+            n_failed_kept += rec["status"] != STATUS_OK
             continue
         if rec is not None:
             stale.append(record_path(root, *frame))
         todo.append(frame)
-    return FramePlan(planned, selected, todo, stale, n_resumed)
+    return FramePlan(planned, selected, todo, stale, n_resumed, n_failed_kept)
 
 
 def check_out_dir(root: Path, config_hash: str) -> bool:

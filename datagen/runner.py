@@ -106,7 +106,7 @@ def generate(
     objects, objects_info = _start_dataset(root, config_path, cfg, cfg_hash, resolved, plan, backend)
     job = Job(str(root), cfg, objects, objects_info, sensor, n_threads, opts.validate)
     n_failed, low = _render(backend, job, plan, opts, root)
-    n_failed += plan.n_failed_before(root)
+    n_failed += plan.n_failed_kept
     assemble(root, resolved, cfg_hash, plan.planned, sensor)
     result = GenerateResult(
         root, cfg_hash, len(plan.planned), len(plan.selected), len(plan.todo), plan.n_resumed, n_failed,
