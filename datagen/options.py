@@ -59,12 +59,9 @@ class GenerateOptions:
     def parallelism(self, n_todo: int) -> tuple[int, int]:
         """(workers, render threads) for ``n_todo`` frames: the defaults, or what was asked (threads
         default to cores / workers)."""
-        n_workers, n_threads = default_parallelism(n_todo)
-        if self.workers is not None:
-            n_workers = self.workers
-            n_threads = max(1, len(os.sched_getaffinity(0)) // max(1, self.workers))
-        if self.render_threads is not None:
-            n_threads = self.render_threads
+        cpus = max(1, len(os.sched_getaffinity(0)))
+        n_workers = default_parallelism(n_todo, cpus)[0] if self.workers is None else self.workers
+        n_threads = self.render_threads or max(1, cpus // max(1, n_workers))  # 0 workers: this process
         return n_workers, n_threads
 
 
