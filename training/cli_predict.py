@@ -39,6 +39,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=["pol", "raw"],
         help="inputs: pol (Stokes) | raw (the raw/ mosaics through the dataset's sensor camera)",
     )
+    p.add_argument(
+        "--translation",
+        default="site",
+        choices=["site", "box"],
+        help="site: the network's translation | box: fitted to the input box at the predicted rotation "
+        "(all four edges, else three with the fourth occluded, else the network's; README, Teacher protocol)",
+    )
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to run the network")
     p.add_argument("--batch-size", type=int, default=16, help="crops per forward pass")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
@@ -64,12 +71,24 @@ def run(args) -> int:
         raise UserError(f"split '{args.split}' not found", str(args.data / args.split))
     # these options are predict()'s keyword arguments of the same names
     keys = ("detections", "device", "batch_size", "workers", "source", "min_score", "best_per_object")
-    opts = {k: getattr(args, k) for k in keys}
+    opts = {k: getattr(args, k) for k in keys + ("translation",)}
+    report: dict = {}
     try:
-        n = predict(args.checkpoint, args.data, args.split, args.out, progress=not args.no_progress, **opts)
+        n = predict(
+            args.checkpoint,
+            args.data,
+            args.split,
+            args.out,
+            progress=not args.no_progress,
+            report=report,
+            **opts,
+        )
     except Polar6dError:
         raise  # printed by polar6d.cli as it is
     except ValueError as e:  # the data pipeline's plain checks (a detections JSON, the obj_ids)
         raise UserError(str(e)) from e
     print(f"predict: {n} estimates -> {args.out}")
+    if "translation" in report:
+        kinds = ", ".join(f"{k} {v}" for k, v in report["translation"].items())
+        print(f"predict: translation fitted to the box: {kinds}")
     return 0

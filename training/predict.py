@@ -2,7 +2,9 @@
 teacher) writing.
 
 Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z; the frame's K, the ROI, the
-object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). The CSV holds R_cam_obj
+object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). With ``translation="box"``, t is
+then fitted to the input box at the predicted R_allo (``training.boxfit``), SITE's t where the fit
+is refused. The CSV holds R_cam_obj
 row-major and t in mm; the ROI npz the predicted normals and mask probability resampled to 64 x 64
 over the ROI square. A checkpoint estimates the objects it was trained on (``obj_ids``), which may
 be some of the dataset's: rows are written for those only.
@@ -21,6 +23,7 @@ from eval.metrics import ad
 from eval.results import ROI_SIZE, PoseEstimate, roi_npz_path, write_bop_results, write_roi_npz
 
 from . import data as tdata
+from .boxfit import FIT_KINDS, BoxFitConfig, fit_translation_to_box, silhouette_points
 from .checkpoint import CheckpointError, load_checkpoint
 from .config import from_dict
 from .modalities import assemble_inputs
@@ -44,6 +47,34 @@ def decode_pose(out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         batch["diameter_m"].to(f64),
     )
     return allo_to_ego(R_allo, t_m), t_m
+
+
+TRANSLATIONS = ("site", "box")
+
+
+def box_translation(
+    out: dict, batch: dict, t_site_m: torch.Tensor, hulls_m: dict[int, np.ndarray], cfg: BoxFitConfig
+) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """Translations fitted to each sample's input box at its predicted allocentric rotation, and the
+    egocentric rotations that follow them (``training.boxfit``).
+
+    Shape: out rot6d (B, 6); batch box_xywh (B, 4), K (B, 3, 3), obj_id (B,); t_site_m (B, 3); hulls_m
+    {obj_id: (H, 3) metres} -> R (B, 3, 3), t_m (B, 3) float64, kinds (B,) of ``FIT_KINDS``.
+    """
+    R_allo = rot6d_to_matrix(out["rot6d"].detach().to(torch.float64)).cpu()
+    t_out, kinds = t_site_m.detach().cpu().to(torch.float64).clone(), []
+    for i in range(R_allo.shape[0]):
+        t_i, kind = fit_translation_to_box(
+            R_allo[i].numpy(),
+            t_out[i].numpy(),
+            batch["box_xywh"][i].tolist(),
+            hulls_m[int(batch["obj_id"][i])],
+            batch["K"][i].double().cpu().numpy(),
+            cfg,
+        )
+        t_out[i] = torch.from_numpy(t_i)
+        kinds.append(kind)
+    return allo_to_ego(R_allo, t_out), t_out, kinds
 
 
 def pose_errors(R: torch.Tensor, t_m: torch.Tensor, batch: dict) -> np.ndarray:
@@ -135,14 +166,21 @@ def predict(
     min_score: float = 0.0,
     best_per_object: bool = False,
     labels: bool = True,
+    translation: str = "site",
+    box_fit: BoxFitConfig | None = None,
+    report: dict | None = None,
 ) -> int:
     """Run a checkpoint over a split (GT boxes, or detections when given); write the CSV and, for a
     teacher (a model that predicts masks and normals), the ROI npz beside it. ``labels=False``: open
-    no label file (detections required), as ``PoseDataset``.
+    no label file (detections required), as ``PoseDataset``. ``translation``: "site" (the network's)
+    or "box" (fitted to the input box, ``box_translation``). ``report``, when given, receives
+    ``translation`` {kind: count} (``FIT_KINDS``, "box" only).
 
     Returns the number of estimates written. The files are written atomically after all
     predictions succeeded, so a failure leaves no partial output.
     """
+    if translation not in TRANSLATIONS:
+        raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
@@ -162,6 +200,10 @@ def predict(
         labels=labels,
     )
     loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
+    hulls_m = {}
+    if translation == "box":  # metres, as the network's translation
+        hulls_m = {o: silhouette_points(ds.reader.model_points_mm(o) * 1e-3) for o in obj_ids}
+    fit_counts = dict.fromkeys(FIT_KINDS, 0)
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []
     it = loader
@@ -174,6 +216,10 @@ def predict(
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
         R, t_m = decode_pose(out, batch)
+        if translation == "box":
+            R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit or BoxFitConfig())
+            for k in kinds:
+                fit_counts[k] += 1
         maps = roi_maps(out) if with_maps else None
         dt = (time.perf_counter() - t0) / R.shape[0]
         score = batch.get("score", torch.ones(R.shape[0]))
@@ -198,6 +244,8 @@ def predict(
             if maps is not None:
                 normals.append(maps[0][i])
                 masks.append(maps[1][i])
+    if report is not None and translation == "box":
+        report["translation"] = fit_counts
     out_csv = Path(out_csv)
     if not with_maps:  # poses only: no ROI maps to score (evaluate --roi names the missing file)
         roi_npz_path(out_csv).unlink(missing_ok=True)  # a stale one would be scored with these poses

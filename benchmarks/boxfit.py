@@ -1,0 +1,82 @@
+"""Benchmark: how often the box-fitted translation (``training.boxfit``) lands within 0.1 d, against SITE.
+
+With the GT rotation (so translation alone is measured), the input box of ``predict --gt-boxes``
+(``bbox_visib``) and a SITE translation simulated with the regressed depth's relative error
+(``--site-depth-error``, default 0.09: SITE's L1 at the protocol's end; 2 px of centre noise), it
+prints, per object and over all GT instances with visib_fract >= ``--min-visib``, the share whose
+translation error is below 0.1 d for SITE alone and for the fit, and how the fit was made (four edges,
+three, SITE kept). ``--amodal`` fits ``bbox_obj`` instead (the unoccluded ceiling).
+
+    python benchmarks/boxfit.py DATASET [--split test] [--min-visib 0.1] [--amodal]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datagen.reader import DatasetReader
+from training.boxfit import FIT_KINDS, fit_translation_to_box, silhouette_points
+from training.pose import ego_to_allo
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("data", type=Path)
+    p.add_argument("--split", default="test")
+    p.add_argument("--min-visib", type=float, default=0.1)
+    p.add_argument("--site-depth-error", type=float, default=0.09, help="relative (log) depth error of SITE")
+    p.add_argument("--amodal", action="store_true", help="fit bbox_obj (no occlusion) instead of bbox_visib")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    r = DatasetReader(a.data)
+    info = r.models_info()
+    hulls = {o: silhouette_points(r.model_points_mm(o) * 1e-3) for o in info}
+    rng = np.random.default_rng(a.seed)
+    hits = collections.defaultdict(lambda: np.zeros(2))  # obj -> (site, fit) hits
+    count, kinds = collections.Counter(), collections.Counter()
+    kind_hits = collections.Counter()
+    t0 = time.perf_counter()
+    for sid, iid in r.frames(a.split):
+        K = r.camera(a.split, sid, iid)["K"]
+        for g in r.gt(a.split, sid, iid):
+            if g["visib_fract"] < a.min_visib or g["px_count_visib"] == 0:
+                continue
+            o = g["obj_id"]
+            R, t = g["T_cam_obj_mm"][:3, :3], g["T_cam_obj_mm"][:3, 3] * 1e-3
+            R_allo = ego_to_allo(torch.tensor(R), torch.tensor(t)).numpy()
+            t_site = t * np.exp(rng.normal(0, a.site_depth_error))
+            t_site[:2] += rng.normal(0, 2 * t[2] / K[0, 0], 2)
+            box = g["bbox_obj"] if a.amodal else g["bbox_visib"]
+            t_fit, kind = fit_translation_to_box(R_allo, t_site, box, hulls[o], K)
+            thr = 0.1 * info[o]["diameter"] * 1e-3
+            ok = np.array([np.linalg.norm(t_site - t) < thr, np.linalg.norm(t_fit - t) < thr])
+            hits[o] += ok
+            count[o] += 1
+            kinds[kind] += 1
+            kind_hits[kind] += int(ok[1])
+    n = sum(count.values())
+    dt = (time.perf_counter() - t0) / max(n, 1)
+    box = "bbox_obj" if a.amodal else "bbox_visib"
+    head = f"{a.data} {a.split}: {n} GT instances (visib >= {a.min_visib}), GT rotation, {box}"
+    print(f"{head}, {dt * 1e3:.0f} ms each")
+    print(f"{'obj':>5} {'n':>5} {'SITE':>7} {'fit':>7}")
+    for o in sorted(count):
+        s, f = hits[o] / count[o]
+        print(f"{o:>5} {count[o]:>5} {s:7.3f} {f:7.3f}")
+    tot = sum(hits.values()) / max(n, 1)
+    print(f"{'all':>5} {n:>5} {tot[0]:7.3f} {tot[1]:7.3f}")
+    for k in FIT_KINDS:
+        if kinds[k]:
+            share, hit = kinds[k] / n, kind_hits[k] / kinds[k]
+            print(f"fit by {k}: {share:.3f} of instances, {hit:.3f} of them within 0.1 d")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
