@@ -314,6 +314,11 @@ class FinetuneConfig(_Section):
         description="scale each sample's pseudo-pose term by lambda_1 from the teacher's self-consistency "
         "IoU (false: lambda_1 = 1).",
     )
+    pseudo_translation: Literal["site", "box"] = Field(
+        "site",
+        description="the teacher's pseudo-label translation: site (its SITE output) | box (fitted to the "
+        "detection box at its rotation, as predict --translation box).",
+    )
     iou_lo: float = Field(0.5, ge=0, le=1, description="self-consistency IoU at which lambda_1 is 0.")
     iou_hi: float = Field(0.9, ge=0, le=1, description="self-consistency IoU from which lambda_1 is 1.")
     w_mask: float = Field(

@@ -33,11 +33,12 @@ from polar6d.errors import Polar6dError
 
 from . import data as tdata
 from . import selfsup
+from .boxfit import BoxFitConfig, silhouette_points
 from .checkpoint import CheckpointError, resume_from, rng_state, save_checkpoint, set_rng_state
 from .config import FinetuneConfig, to_dict
 from .losses import total_loss
 from .modalities import assemble_inputs
-from .predict import decode_pose, load_model, roi_maps
+from .predict import box_translation, decode_pose, load_model, roi_maps
 from .runlog import plot_curves, write_metrics
 from .trainer import DistInfo, pick_device
 
@@ -257,11 +258,12 @@ class Finetuner:
         normals (N, r, r, 3), keep (N, r, r) bool, iou (N,), lambda1 (N,).
         """
         path = self.run_dir / "pseudo_labels.pt"
+        box = self.cfg.pseudo_translation == "box"
         if path.is_file():
             try:
                 pl = torch.load(path, weights_only=True)
-                if int(pl["n"]) == len(self.ds):
-                    return {k: v for k, v in pl.items() if k != "n"}
+                if int(pl["n"]) == len(self.ds) and bool(pl.get("box_translation", False)) == box:
+                    return {k: v for k, v in pl.items() if k not in ("n", "box_translation")}
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
         r, tm = self.res, self.tcfg.model
@@ -272,10 +274,17 @@ class Finetuner:
 
             it = tqdm(loader, desc="pseudo labels", unit="batch", dynamic_ncols=True)
         rows: dict[str, list] = {k: [] for k in ("R", "t_m", "mask", "normals", "rendered", "roi", "frame")}
+        hulls_m = {}
+        if box:
+            read = self.ds.reader.model_points_mm
+            hulls_m = {o: silhouette_points(read(o) * 1e-3) for o in self.ds.obj_ids}
         for raw in it:
             batch = assemble_inputs(raw, tm.modality, self.device)
             out = self.teacher(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
             R, t_m = decode_pose(out, batch)
+            if box:
+                R, t_m, _ = box_translation(out, batch, t_m, hulls_m, BoxFitConfig())
+                R, t_m = R.to(self.device), t_m.to(self.device)
             n, mask = (torch.from_numpy(a) for a in roi_maps(out, r))  # resampled as predict's ROI maps
             rendered, _, _ = self._render(R, t_m, batch["K_crop"], batch["obj_id"], seed=0)
             rows["R"].append(R.float().cpu())
@@ -293,7 +302,7 @@ class Finetuner:
         pl["iou"] = selfsup.masked_iou(pl.pop("rendered") > 0.5, teacher_visible, pl["keep"])
         pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], self.cfg.iou_lo, self.cfg.iou_hi)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        cache = {**pl, "n": torch.tensor(len(self.ds))}
+        cache = {**pl, "n": torch.tensor(len(self.ds)), "box_translation": torch.tensor(box)}
         atomic_write_with(path, lambda tmp: torch.save(cache, tmp), suffix=".tmp")
         return pl
 

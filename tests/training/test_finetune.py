@@ -17,6 +17,7 @@ from training.config import FinetuneConfig, resolve
 from training.data import PoseDataset, build_loader
 from training.finetune import Finetuner
 from training.modalities import assemble_inputs
+from training.predict import predict
 from training.trainer import Trainer
 
 from .fixtures import gt_detections, make_tiny_dataset
@@ -113,6 +114,28 @@ def test_pseudo_labels_and_the_physics_term_points_to_the_true_pose(setup, tmp_p
     assert torch.all(at_gt < 0.02), at_gt
     for R_, t_ in ((R @ turn.double(), t), (R, t + torch.tensor([0.0, 0.01, 0.0], dtype=torch.float64))):
         assert torch.all(physics(R_, t_) > at_gt)
+
+
+def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_path):
+    """finetune.pseudo_translation=box: the pseudo poses are predict --translation box's on the same
+    crops, and a cache made with the other setting is not reused."""
+    captures, dets, teacher, student = setup
+    run = tmp_path / "r"
+    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu")
+    site = Finetuner(teacher, student, captures, "train", dets, run, cfg, progress=False).pseudo_labels()
+    cfg_box = cfg.model_copy(update={"pseudo_translation": "box"})
+    ft = Finetuner(teacher, student, captures, "train", dets, run, cfg_box, progress=False)
+    box = ft.pseudo_labels()
+    assert not torch.allclose(site["t_m"], box["t_m"])  # the site cache was not taken
+    out = tmp_path / "p.csv"
+    predict(teacher, captures, "train", out, detections=dets, labels=False, translation="box", progress=False,
+            min_score=cfg.min_score, best_per_object=cfg.best_per_object)  # fmt: skip
+    by_key = {(e.scene_id, e.im_id, e.obj_id): e for e in read_bop_results(out)}
+    assert len(by_key) == len(ft.ds)
+    for i, ref in enumerate(ft.ds.samples):
+        e = by_key[(ref.scene_id, ref.im_id, ref.obj_id)]
+        np.testing.assert_allclose(box["t_m"][i].double().numpy() * 1e3, e.t_mm, atol=1e-3)
+        np.testing.assert_allclose(box["R"][i].double().numpy(), e.R, atol=1e-5)
 
 
 @pytest.mark.parametrize("case", ["student_is_teacher", "bad_detections", "raw_without_sensor", "no_mesh"])
