@@ -43,7 +43,8 @@ def main() -> int:
     kind_hits = collections.Counter()
     t0 = time.perf_counter()
     for sid, iid in r.frames(a.split):
-        K = r.camera(a.split, sid, iid)["K"]
+        cam = r.camera(a.split, sid, iid)
+        K, wh = cam["K"], (cam["width"], cam["height"])
         for g in r.gt(a.split, sid, iid):
             if g["visib_fract"] < a.min_visib or g["px_count_visib"] == 0:
                 continue
@@ -53,7 +54,7 @@ def main() -> int:
             t_site = t * np.exp(rng.normal(0, a.site_depth_error))
             t_site[:2] += rng.normal(0, 2 * t[2] / K[0, 0], 2)
             box = g["bbox_obj"] if a.amodal else g["bbox_visib"]
-            t_fit, kind = fit_translation_to_box(R_allo, t_site, box, hulls[o], K)
+            t_fit, kind = fit_translation_to_box(R_allo, t_site, box, hulls[o], K, image_wh=wh)
             thr = 0.1 * info[o]["diameter"] * 1e-3
             ok = np.array([np.linalg.norm(t_site - t) < thr, np.linalg.norm(t_fit - t) < thr])
             hits[o] += ok

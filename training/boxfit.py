@@ -12,7 +12,9 @@ hull edges (u_min, v_min, u_max, v_max). A BOP box spans the first to the last *
 centre*, on average half a pixel inside the hull, so the box edges predicted by t are
 (u_min + 1/2, v_min + 1/2, u_max - 1/2, v_max - 1/2) (docs/conventions.md, "Pixels").
 
-Four edges, three unknowns; Gauss-Newton on t with a numerical Jacobian, from the SITE translation:
+Four edges, three unknowns; Gauss-Newton on t with a numerical Jacobian, from the SITE translation.
+An edge within a pixel of the image border (``image_wh`` given) is cut: the object may go on beyond
+it, so it is the edge to drop in step 2 and step 1 is skipped; with two cut edges SITE's t stands.
 1. all four edges: kept when every edge is matched to ``full_tol_px`` (the rotation explains the box's
    shape: the object is not cut by an occluder or the image border);
 2. else each edge in turn dropped (one side occluded or cut): kept when the three others match to
@@ -96,6 +98,7 @@ def fit_translation_to_box(
     points_obj_m: np.ndarray,
     K: np.ndarray,
     cfg: BoxFitConfig = BoxFitConfig(),
+    image_wh: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, str]:
     """Translation (metres) fitted to a BOP box, and which step of the module docstring gave it.
 
@@ -105,6 +108,8 @@ def fit_translation_to_box(
         box_xywh: the input box (GT ``bbox_visib`` or a detection), BOP (x, y, w, h) pixels.
         points_obj_m: model vertices in the object frame, metres (their hull is what projects).
         K: the frame's intrinsics.
+        image_wh: the frame's (width, height) in pixels, to recognise edges cut by the border (None:
+            no edge is taken as cut).
 
     Returns:
         (t_m (3,) float64, kind) with kind one of ``FIT_KINDS``.
@@ -119,12 +124,18 @@ def fit_translation_to_box(
     target = np.array([x, y, x + w, y + h])
     if not (np.all(np.isfinite(t0)) and t0[2] > 0 and w > 0 and h > 0):
         return t0, "site"
+    cut = np.zeros(4, bool)  # edges on the image border: the object may go on beyond them
+    if image_wh is not None:
+        W, H = image_wh
+        cut = np.array([x <= 0.5, y <= 0.5, x + w >= W - 1.5, y + h >= H - 1.5])
+    if cut.sum() > 1:
+        return t0, "site"
     all4 = np.ones(4, bool)
     t_full, res = _gauss_newton(R_allo, X, K, target, all4, t0.copy(), cfg.iters)
-    if np.all(np.abs(res) <= cfg.full_tol_px):
+    if not cut.any() and np.all(np.abs(res) <= cfg.full_tol_px):
         return t_full, "full"
     best = None
-    for k in range(4):
+    for k in np.flatnonzero(cut) if cut.any() else range(4):  # a border edge is the one to drop
         use = all4.copy()
         use[k] = False
         t, res = _gauss_newton(R_allo, X, K, target, use, t_full.copy(), cfg.iters)

@@ -10,7 +10,8 @@ resumes exactly.
 Per sample (R = input_res, O = output_res), numpy:
     stokes (3, C, R, R) float32 linear Stokes (C = 3, or 1 for a mono raw camera), prior_eta (),
     K, K_crop (3, 3) (K_crop at input res), box_xywh (4,) (the input box: GT bbox_visib or the
-    detection, BOP x, y, w, h), roi_center_px (2,), roi_size_px (),
+    detection, BOP x, y, w, h), image_wh (2,) (the frame's width, height), roi_center_px (2,),
+    roi_size_px (),
     coords2d (2, O, O), mask_visib (1, O, O), nocs (3, O, O), normals (3, O, O) (both 0 outside
     this instance's visible mask), R_cam_obj (3, 3), t_cam_obj_m (3,), rot6d_allo (6,),
     site (3,) (``training.pose.site_encode``: dimensionless), model_points_m (P, 3), extent_m (3,),
@@ -395,6 +396,7 @@ class PoseDataset(Dataset):
             "K": K.astype(np.float32),
             "K_crop": crop_intrinsics(K, center, size, R_in).astype(np.float32),
             "box_xywh": np.asarray(ref.bbox, np.float32),
+            "image_wh": np.array([W, H], np.int64),
             "roi_center_px": np.asarray(center, np.float32),
             "roi_size_px": np.float32(size),
             "coords2d": crop_coords2d(center, size, O, W, H),

@@ -58,8 +58,9 @@ def box_translation(
     """Translations fitted to each sample's input box at its predicted allocentric rotation, and the
     egocentric rotations that follow them (``training.boxfit``).
 
-    Shape: out rot6d (B, 6); batch box_xywh (B, 4), K (B, 3, 3), obj_id (B,); t_site_m (B, 3); hulls_m
-    {obj_id: (H, 3) metres} -> R (B, 3, 3), t_m (B, 3) float64, kinds (B,) of ``FIT_KINDS``.
+    Shape: out rot6d (B, 6); batch box_xywh (B, 4), image_wh (B, 2), K (B, 3, 3), obj_id (B,);
+    t_site_m (B, 3); hulls_m {obj_id: (H, 3) metres} -> R (B, 3, 3), t_m (B, 3) float64, kinds (B,) of
+    ``FIT_KINDS``.
     """
     R_allo = rot6d_to_matrix(out["rot6d"].detach().to(torch.float64)).cpu()
     t_out, kinds = t_site_m.detach().cpu().to(torch.float64).clone(), []
@@ -71,6 +72,7 @@ def box_translation(
             hulls_m[int(batch["obj_id"][i])],
             batch["K"][i].double().cpu().numpy(),
             cfg,
+            image_wh=tuple(int(v) for v in batch["image_wh"][i]),
         )
         t_out[i] = torch.from_numpy(t_i)
         kinds.append(kind)

@@ -123,6 +123,24 @@ def test_one_occluded_edge_is_dropped_two_fall_back_to_site():
     assert fit_translation_to_box(R_allo, bad, cut, X, K)[1] == "site"
 
 
+def test_an_edge_on_the_image_border_is_the_one_dropped():
+    R_allo, t_true = _pose()
+    X = silhouette_points(_box_points())
+    e = box_edges_px(R_allo, t_true, X, K)
+    W, H = int(e[2]) - 8, int(e[3]) - 5  # the object runs past the right (and, below, the bottom) border
+    t_site = t_true * np.array([1.0, 1.0, 1.1])
+    right_cut = [e[0], e[1], (W - 1) - e[0], e[3] - e[1]]
+    t, kind = fit_translation_to_box(R_allo, t_site, right_cut, X, K, image_wh=(W, 400))
+    assert kind == "drop_one"
+    np.testing.assert_allclose(t, t_true, atol=1e-6)
+    corner_cut = [e[0], e[1], (W - 1) - e[0], (H - 1) - e[1]]
+    t, kind = fit_translation_to_box(R_allo, t_site, corner_cut, X, K, image_wh=(W, H))
+    assert kind == "site" and np.array_equal(t, t_site)
+    # inside the image the same box is an ordinary one: the border rule does not fire
+    e_box = [e[0], e[1], e[2] - e[0], e[3] - e[1]]
+    assert fit_translation_to_box(R_allo, t_site, e_box, X, K, image_wh=(640, 480))[1] == "full"
+
+
 def test_writer_boxes_of_unoccluded_instances_give_the_gt_translation(tmp_path):
     """The tiny dataset's own masks -> bbox_visib (datagen's BOP writer), GT rotation: the box fit lands
     within a pixel's worth of depth of the GT; its error is far below SITE's scale of 1e-1."""
