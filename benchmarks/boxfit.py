@@ -1,13 +1,16 @@
-"""Benchmark: how often the box-fitted translation (``training.boxfit``) lands within 0.1 d, against SITE.
+"""Benchmark: how often the box-fitted translation (``training.boxfit``) gives ADD(-S) < 0.1 d, against SITE.
 
 With the GT rotation (so translation alone is measured), the input box of ``predict --gt-boxes``
 (``bbox_visib``) and a SITE translation simulated with the regressed depth's relative error
 (``--site-depth-error``, default 0.09: SITE's L1 at the protocol's end; 2 px of centre noise), it
-prints, per object and over all GT instances with visib_fract >= ``--min-visib``, the share whose
-translation error is below 0.1 d for SITE alone and for the fit, and how the fit was made (four edges,
-three, SITE kept). ``--amodal`` fits ``bbox_obj`` instead (the unoccluded ceiling).
+prints, per object and over all GT instances with visib_fract >= ``--min-visib``, the share with
+ADD(-S) below 0.1 d for SITE alone and for the fit (with the GT rotation: the translation error
+alone), and how the fit was made (four edges, three, SITE kept). ``--amodal`` fits ``bbox_obj``
+instead (the unoccluded ceiling); ``--rot-error-deg A`` turns each GT rotation by A degrees about a
+random axis first (both SITE and the fit then carry that rotation error), to see how right a
+predicted rotation must be.
 
-    python benchmarks/boxfit.py DATASET [--split test] [--min-visib 0.1] [--amodal]
+    python benchmarks/boxfit.py DATASET [--split test] [--min-visib 0.1] [--amodal] [--rot-error-deg A]
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import numpy as np
 import torch
 
 from datagen.reader import DatasetReader
+from eval.metrics import ad
+from eval.symmetry import axis_angle_matrix
 from training.boxfit import FIT_KINDS, fit_translation_to_box, silhouette_points
-from training.pose import ego_to_allo
+from training.pose import allo_to_ego, ego_to_allo
 
 
 def main() -> int:
@@ -32,11 +37,14 @@ def main() -> int:
     p.add_argument("--min-visib", type=float, default=0.1)
     p.add_argument("--site-depth-error", type=float, default=0.09, help="relative (log) depth error of SITE")
     p.add_argument("--amodal", action="store_true", help="fit bbox_obj (no occlusion) instead of bbox_visib")
+    p.add_argument("--rot-error-deg", type=float, default=0.0, help="turn the GT rotation by this much")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
     r = DatasetReader(a.data)
     info = r.models_info()
     hulls = {o: silhouette_points(r.model_points_mm(o) * 1e-3) for o in info}
+    points_m = {o: r.model_points_mm(o)[::4] * 1e-3 for o in info}  # ADD(-S) on every 4th vertex
+    symmetric = {o: any(k.startswith("symmetries") for k in info[o]) for o in info}
     rng = np.random.default_rng(a.seed)
     hits = collections.defaultdict(lambda: np.zeros(2))  # obj -> (site, fit) hits
     count, kinds = collections.Counter(), collections.Counter()
@@ -51,12 +59,18 @@ def main() -> int:
             o = g["obj_id"]
             R, t = g["T_cam_obj_mm"][:3, :3], g["T_cam_obj_mm"][:3, 3] * 1e-3
             R_allo = ego_to_allo(torch.tensor(R), torch.tensor(t)).numpy()
+            if a.rot_error_deg:
+                axis = rng.normal(size=3)
+                R_allo = axis_angle_matrix(axis / np.linalg.norm(axis), np.radians(a.rot_error_deg)) @ R_allo
             t_site = t * np.exp(rng.normal(0, a.site_depth_error))
             t_site[:2] += rng.normal(0, 2 * t[2] / K[0, 0], 2)
+            R_site = allo_to_ego(torch.tensor(R_allo), torch.tensor(t_site)).numpy()
             box = g["bbox_obj"] if a.amodal else g["bbox_visib"]
             t_fit, kind = fit_translation_to_box(R_allo, t_site, box, hulls[o], K, image_wh=wh)
             thr = 0.1 * info[o]["diameter"] * 1e-3
-            ok = np.array([np.linalg.norm(t_site - t) < thr, np.linalg.norm(t_fit - t) < thr])
+            pts, sym = points_m[o], symmetric[o]
+            R_fit = allo_to_ego(torch.tensor(R_allo), torch.tensor(t_fit)).numpy()
+            ok = np.array([ad(R_site, t_site, R, t, pts, sym) < thr, ad(R_fit, t_fit, R, t, pts, sym) < thr])
             hits[o] += ok
             count[o] += 1
             kinds[kind] += 1
