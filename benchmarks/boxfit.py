@@ -78,7 +78,8 @@ def main() -> int:
     n = sum(count.values())
     dt = (time.perf_counter() - t0) / max(n, 1)
     box = "bbox_obj" if a.amodal else "bbox_visib"
-    head = f"{a.data} {a.split}: {n} GT instances (visib >= {a.min_visib}), GT rotation, {box}"
+    rot = f"GT rotation turned by {a.rot_error_deg} deg" if a.rot_error_deg else "GT rotation"
+    head = f"{a.data} {a.split}: {n} GT instances (visib >= {a.min_visib}), {rot}, {box}"
     print(f"{head}, {dt * 1e3:.0f} ms each")
     print(f"{'obj':>5} {'n':>5} {'SITE':>7} {'fit':>7}")
     for o in sorted(count):
