@@ -26,7 +26,7 @@ import torch
 from datagen.reader import DatasetReader
 from eval.metrics import ad
 from eval.symmetry import axis_angle_matrix
-from training.boxfit import FIT_KINDS, fit_translation_to_box, silhouette_points
+from training.boxfit import FIT_KINDS, fit_translation_to_box, model_hulls_m
 from training.pose import allo_to_ego, ego_to_allo
 
 
@@ -42,7 +42,7 @@ def main() -> int:
     a = p.parse_args()
     r = DatasetReader(a.data)
     info = r.models_info()
-    hulls = {o: silhouette_points(r.model_points_mm(o) * 1e-3) for o in info}
+    hulls = model_hulls_m(r, info)
     points_m = {o: r.model_points_mm(o)[::4] * 1e-3 for o in info}  # ADD(-S) on every 4th vertex
     symmetric = {o: any(k.startswith("symmetries") for k in info[o]) for o in info}
     rng = np.random.default_rng(a.seed)

@@ -35,7 +35,8 @@ import torch
 
 from .pose import allo_to_ego
 
-__all__ = ["BoxFitConfig", "box_edges_px", "fit_translation_to_box", "silhouette_points", "FIT_KINDS"]
+__all__ = ["BoxFitConfig", "box_edges_px", "fit_translation_to_box", "silhouette_points", "model_hulls_m"]
+__all__ += ["FIT_KINDS"]
 
 FIT_KINDS = ("full", "drop_one", "site")
 
@@ -59,6 +60,14 @@ def silhouette_points(points_obj_m: np.ndarray) -> np.ndarray:
 
     X = np.asarray(points_obj_m, np.float64)
     return X[np.sort(ConvexHull(X).vertices)]
+
+
+def model_hulls_m(reader, obj_ids) -> dict[int, np.ndarray]:
+    """``silhouette_points`` of each object's model vertices, in metres, from a ``DatasetReader``.
+
+    Shape: -> {obj_id: (H, 3)}.
+    """
+    return {int(o): silhouette_points(reader.model_points_mm(o) * 1e-3) for o in obj_ids}
 
 
 def box_edges_px(R_allo: np.ndarray, t_m: np.ndarray, points_obj_m: np.ndarray, K: np.ndarray) -> np.ndarray:

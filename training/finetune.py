@@ -33,7 +33,7 @@ from polar6d.errors import Polar6dError
 
 from . import data as tdata
 from . import selfsup
-from .boxfit import BoxFitConfig, silhouette_points
+from .boxfit import BoxFitConfig, model_hulls_m
 from .checkpoint import CheckpointError, resume_from, rng_state, save_checkpoint, set_rng_state
 from .config import FinetuneConfig, to_dict
 from .losses import total_loss
@@ -274,10 +274,7 @@ class Finetuner:
 
             it = tqdm(loader, desc="pseudo labels", unit="batch", dynamic_ncols=True)
         rows: dict[str, list] = {k: [] for k in ("R", "t_m", "mask", "normals", "rendered", "roi", "frame")}
-        hulls_m = {}
-        if box:
-            read = self.ds.reader.model_points_mm
-            hulls_m = {o: silhouette_points(read(o) * 1e-3) for o in self.ds.obj_ids}
+        hulls_m = model_hulls_m(self.ds.reader, self.ds.obj_ids) if box else {}
         for raw in it:
             batch = assemble_inputs(raw, tm.modality, self.device)
             out = self.teacher(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])

@@ -23,7 +23,7 @@ from eval.metrics import ad
 from eval.results import ROI_SIZE, PoseEstimate, roi_npz_path, write_bop_results, write_roi_npz
 
 from . import data as tdata
-from .boxfit import FIT_KINDS, BoxFitConfig, fit_translation_to_box, silhouette_points
+from .boxfit import FIT_KINDS, BoxFitConfig, fit_translation_to_box, model_hulls_m
 from .checkpoint import CheckpointError, load_checkpoint
 from .config import from_dict
 from .modalities import assemble_inputs
@@ -204,7 +204,7 @@ def predict(
     loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
     hulls_m = {}
     if translation == "box":  # metres, as the network's translation
-        hulls_m = {o: silhouette_points(ds.reader.model_points_mm(o) * 1e-3) for o in obj_ids}
+        hulls_m = model_hulls_m(ds.reader, obj_ids)
     fit_counts = dict.fromkeys(FIT_KINDS, 0)
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []

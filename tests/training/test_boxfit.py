@@ -8,7 +8,13 @@ import torch
 from datagen.layout import read_scene_gt_info
 from eval.results import read_bop_results
 from polar6d.cli import main as cli_main
-from training.boxfit import BoxFitConfig, box_edges_px, fit_translation_to_box, silhouette_points
+from training.boxfit import (
+    BoxFitConfig,
+    box_edges_px,
+    fit_translation_to_box,
+    model_hulls_m,
+    silhouette_points,
+)
 from training.data import PoseDataset, build_loader
 from training.pose import allo_to_ego, ego_to_allo
 from training.predict import box_translation, decode_pose, predict
@@ -147,7 +153,7 @@ def test_writer_boxes_of_unoccluded_instances_give_the_gt_translation(tmp_path):
     root = make_tiny_dataset(tmp_path / "d", n_frames=3, width=192, height=144)
     ds = PoseDataset(root, "train", input_res=32, output_res=8, train=False, augment=False)
     batch = next(iter(build_loader(ds, len(ds), shuffle=False, seed=0, epoch=0)))
-    hulls = {o: silhouette_points(ds.reader.model_points_mm(o) * 1e-3) for o in ds.obj_index}
+    hulls = model_hulls_m(ds.reader, ds.obj_ids)
     out = {"rot6d": batch["rot6d_allo"], "site": batch["site"]}
     _, t_gt = decode_pose(out, batch)
     t_site = t_gt * torch.tensor([1.0, 1.0, 1.15], dtype=torch.float64)
