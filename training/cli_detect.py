@@ -28,7 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--seed", type=int, default=None, help="seed of the init, data order and augmentation")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     t.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
-    t.add_argument("--inputs", choices=["rgb", "rgb+pol"], default=None, help="network input channels")
+    t.add_argument(
+        "--inputs",
+        choices=["rgb", "rgb+pol"],
+        default=None,
+        help="network input channels (the preset's: rgb+pol for cpu and cpu-scratch, rgb for tiny)",
+    )
     t.add_argument(
         "--pretrained",
         default=None,

@@ -151,6 +151,18 @@ def test_input_is_normalised_s0_and_raw_source_reads_the_mosaic(tmp_path):
         DetectionDataset(make_tiny_dataset(tmp_path / "pol", n_frames=1), "train", source="raw")
 
 
+def test_cpu_presets_feed_polarisation_and_an_override_wins():
+    """The measured presets use S0 + DoLP + AoLP (fork / knife AP50 over 0.8 only with them)."""
+    for preset in ("cpu", "cpu-scratch"):
+        cfg = resolve(preset, {"pretrained": None})
+        assert cfg.model["inputs"] == "rgb+pol"
+        net = build_detector(DetectorConfig.from_dict({**cfg.model, "num_classes": 2}), seed=0)
+        first = next(m for m in net.modules() if isinstance(m, torch.nn.Conv2d))
+        assert first.in_channels == 6
+    assert resolve("cpu", {"model": {"inputs": "rgb"}}).model["inputs"] == "rgb"
+    assert resolve("tiny").model.get("inputs", "rgb") == "rgb"
+
+
 # --------------------------------------------------------------------------------------- training
 
 
