@@ -314,6 +314,15 @@ class FinetuneConfig(_Section):
         description="scale each sample's pseudo-pose term by lambda_1 from the teacher's self-consistency "
         "IoU (false: lambda_1 = 1).",
     )
+    geo_min_cover: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="the mask and normal terms use a sample only where the teacher's mask covers at least "
+        "this fraction of the silhouette rendered at the teacher's own pose (0: every sample). A nearly "
+        "empty teacher mask (thin objects on an unseen domain) would otherwise push the student's object "
+        "away from the camera.",
+    )
     pseudo_translation: Literal["site", "box"] = Field(
         "site",
         description="the teacher's pseudo-label translation: site (its SITE output) | box (fitted to the "

@@ -255,14 +255,16 @@ class Finetuner:
         """The teacher's pseudo labels of every sample (module docstring, 2); cached in the run folder.
 
         Returns tensors indexed by sample: R (N, 3, 3), t_m (N, 3), mask (N, r, r) probability,
-        normals (N, r, r, 3), keep (N, r, r) bool, iou (N,), lambda1 (N,).
+        normals (N, r, r, 3), keep (N, r, r) bool, iou (N,), lambda1 (N,), cover (N,)
+        (``selfsup.mask_coverage``).
         """
         path = self.run_dir / "pseudo_labels.pt"
         box = self.cfg.pseudo_translation == "box"
         if path.is_file():
             try:
                 pl = torch.load(path, weights_only=True)
-                if int(pl["n"]) == len(self.ds) and bool(pl.get("box_translation", False)) == box:
+                same = int(pl["n"]) == len(self.ds) and bool(pl.get("box_translation", False)) == box
+                if same and "cover" in pl:
                     return {k: v for k, v in pl.items() if k not in ("n", "box_translation")}
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
@@ -296,7 +298,9 @@ class Finetuner:
         pl = {k: torch.cat(v) for k, v in rows.items() if k not in ("roi", "frame")}
         pl["keep"] = self._keep(pl["mask"], rows["roi"], rows["frame"])
         teacher_visible = pl["mask"] > 0.5
-        pl["iou"] = selfsup.masked_iou(pl.pop("rendered") > 0.5, teacher_visible, pl["keep"])
+        rendered = pl.pop("rendered") > 0.5
+        pl["iou"] = selfsup.masked_iou(rendered, teacher_visible, pl["keep"])
+        pl["cover"] = selfsup.mask_coverage(teacher_visible, rendered, pl["keep"])
         pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], self.cfg.iou_lo, self.cfg.iou_hi)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         cache = {**pl, "n": torch.tensor(len(self.ds)), "box_translation": torch.tensor(box)}
@@ -349,10 +353,11 @@ class Finetuner:
             visible = pl["mask"] > 0.5
             use = interior & keep & visible & (batch["valid_in"][:, 0] > 0)
             rho = batch["dolp"][:, 0]
+            geo_ok = (pl["cover"] >= c.geo_min_cover).to(mask.dtype)
             if c.w_mask:
-                terms["mask"] = selfsup.mask_agreement(mask, pl["mask"], keep)
+                terms["mask"] = selfsup.mask_agreement(mask, pl["mask"], keep) * geo_ok
             if c.w_normal:
-                terms["normal"] = selfsup.normal_agreement(normals, pl["normals"], use)
+                terms["normal"] = selfsup.normal_agreement(normals, pl["normals"], use) * geo_ok
             K, eta = batch["K_crop"], batch["prior_eta"]
             pred = selfsup.predicted_polarisation(normals, K, eta) if c.w_physics or c.w_aolp else None
             if c.w_physics:

@@ -7,7 +7,9 @@ them per sample.
   form, L1, in units of the object's diameter) of the full poses, rotation and translation;
 * lambda_1 from the teacher's self-consistency: the IoU of its predicted mask with the silhouette
   rendered at its own predicted pose (``self_consistency_weight``);
-* L_mask = mean |rendered silhouette - teacher mask| over the pixels the comparison may use;
+* L_mask = mean |rendered silhouette - teacher mask| over the pixels the comparison may use, for the
+  samples whose teacher mask covers at least ``geo_min_cover`` of the silhouette rendered at the
+  teacher's own pose (``mask_coverage``; the same samples carry L_normal);
 * L_normal = mean (1 - cos) of rendered vs teacher normals (optional);
 * L_physics = mean of min(|rho - rho_d|, |rho - rho_s|) (``physics_dop``);
 * L_aolp = DoLP-weighted mean of min over (phi_d, phi_s) of the pi-periodic AoLP distance (optional).
@@ -59,6 +61,16 @@ def masked_iou(a: torch.Tensor, b: torch.Tensor, keep: torch.Tensor) -> torch.Te
     inter = (a & b & keep).flatten(1).sum(1).float()
     union = ((a | b) & keep).flatten(1).sum(1).float()
     return torch.where(union > 0, inter / union.clamp_min(1.0), torch.zeros_like(union))
+
+
+def mask_coverage(teacher_visible: torch.Tensor, rendered: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """|teacher mask| / |silhouette rendered at the teacher's own pose|, both over the ``keep`` pixels;
+    0 where the render is empty. A teacher mask far smaller than its own pose's silhouette (a thin
+    object it barely segments) is no target for the mask term: matching it would shrink the student's
+    silhouette, i.e. push the object away. Shape: (B, H, W) bool x3 -> (B,)."""
+    num = (teacher_visible & keep).flatten(1).sum(1).float()
+    den = (rendered & keep).flatten(1).sum(1).float()
+    return torch.where(den > 0, num / den.clamp_min(1.0), torch.zeros_like(num))
 
 
 def self_consistency_weight(iou: torch.Tensor, lo: float = 0.5, hi: float = 0.9) -> torch.Tensor:

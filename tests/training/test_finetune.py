@@ -185,3 +185,36 @@ def test_ema_teacher_targets_and_update(setup, tmp_path):
             moved += int(not torch.equal(v, before[k]))
     assert moved > 0
     assert "ema" in load_checkpoint(tmp_path / "r" / "checkpoints" / "last.pt")
+
+
+def test_mask_coverage_by_hand():
+    keep = torch.ones(2, 4, 4, dtype=torch.bool)
+    rendered = torch.zeros(2, 4, 4, dtype=torch.bool)
+    rendered[0, :2] = True  # 8 pixels
+    teacher = torch.zeros(2, 4, 4, dtype=torch.bool)
+    teacher[0, 0, :2] = teacher[1, 0, 0] = True  # 2 of them; sample 1 renders nothing
+    np.testing.assert_allclose(selfsup.mask_coverage(teacher, rendered, keep).numpy(), [0.25, 0.0])
+    keep[0, 1] = False  # only the first row counts: 2 / 4
+    assert float(selfsup.mask_coverage(teacher, rendered, keep)[0]) == 0.5
+
+
+def test_mask_term_skips_a_sample_whose_teacher_mask_is_empty(setup, tmp_path):
+    """A teacher mask that misses its own pose's silhouette (here: emptied) is no mask target under
+    finetune.geo_min_cover, while the other samples keep theirs; with geo_min_cover = 0 it counts and
+    pulls the student's silhouette towards nothing."""
+    captures, dets, teacher, student = setup
+    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu", w_physics=0.0, w_pseudo=0.0)
+    ft = Finetuner(teacher, student, captures, "train", dets, tmp_path / "r", cfg, progress=False)
+    pl_all = ft.pseudo_labels()
+    assert pl_all["cover"].shape == (len(ft.ds),)
+    raw = next(iter(build_loader(ft.ds, len(ft.ds), shuffle=False, seed=0, epoch=0)))
+    batch = assemble_inputs(raw, ft.scfg.model.modality, "cpu")
+    pl = {k: v[batch["index"].long()] for k, v in pl_all.items()}
+    pl["mask"] = pl["mask"].clone()
+    pl["mask"][0] = 0.0
+    pl["cover"] = torch.ones(len(pl["mask"]))
+    pl["cover"][0] = 0.0  # an empty teacher mask covers nothing (test_mask_coverage_by_hand)
+    guarded = ft.losses(batch, pl, seed=0)["mask"].detach()
+    assert guarded[0].item() == 0.0 and torch.all(guarded[1:] > 0)
+    ft.cfg = cfg.model_copy(update={"geo_min_cover": 0.0})
+    assert ft.losses(batch, pl, seed=0)["mask"][0].item() > 0.0
