@@ -70,25 +70,21 @@ class DetectTrainConfig:
         return asdict(self)
 
 
+# 10 epochs of the 400 train frames (320 x 256) of scenes/teacher_cpu.yaml: 20 min on the 2-core VM
+# (docs/detect.md). rgb+pol: DoLP and AoLP beside S0 bring the fork and knife over AP50 0.8
+# (0.812 / 0.838 against 0.770 / 0.769 with rgb alone)
+_CPU = {
+    "steps": 1000,
+    "batch_size": 4,
+    "val_every": 250,
+    "pretrained": "auto",
+    "model": {"inputs": "rgb+pol"},
+}
+
 PRESETS: dict[str, dict] = {
-    # 10 epochs of the 400 train frames (320 x 256) of scenes/teacher_cpu.yaml: 20 min on the 2-core VM
-    # (docs/detect.md). rgb+pol: DoLP and AoLP beside S0 bring the fork and knife over AP50 0.8
-    # (0.812 / 0.838 against 0.770 / 0.769 with rgb alone)
-    "cpu": {
-        "steps": 1000,
-        "batch_size": 4,
-        "val_every": 250,
-        "pretrained": "auto",
-        "model": {"inputs": "rgb+pol"},
-    },
+    "cpu": _CPU,
     # the same from a random backbone
-    "cpu-scratch": {
-        "steps": 1000,
-        "batch_size": 4,
-        "val_every": 250,
-        "pretrained": None,
-        "model": {"inputs": "rgb+pol"},
-    },
+    "cpu-scratch": {**_CPU, "pretrained": None},
     # tests: a few steps on a tiny dataset
     "tiny": {
         "steps": 4,
