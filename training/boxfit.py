@@ -35,8 +35,14 @@ import torch
 
 from .pose import allo_to_ego
 
-__all__ = ["BoxFitConfig", "box_edges_px", "fit_translation_to_box", "silhouette_points", "model_hulls_m"]
-__all__ += ["FIT_KINDS"]
+__all__ = [
+    "BoxFitConfig",
+    "box_edges_px",
+    "fit_translation_to_box",
+    "silhouette_points",
+    "model_hulls_m",
+    "FIT_KINDS",
+]
 
 FIT_KINDS = ("full", "drop_one", "site")
 
