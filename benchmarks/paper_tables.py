@@ -7,6 +7,9 @@
 ``--table1`` takes four ``make teacher-cpu`` folders, in this order (Table 1's rows):
 ``MODALITY=rgb NORMALS=0``, ``MODALITY=polrgb NORMALS=0``, ``MODALITY=polrgb`` (normals on) and
 ``MODALITY=polrgb+phyn``; ``--table3`` the ``table3.json`` of a ``make selfsup-cpu OUT=DIR``.
+``--table1`` given again (four more folders, e.g. the same rows with ``SEED=1``) adds a seed: Tables 1
+and 2 then print the mean over the seeds, and Table 1 ``mean±h`` with h half the range, so the
+interval spans every seed's value (for two seeds, both values are mean ± h).
 
 - **Table 1** (modalities): cup and fork, ADD (``add``) and the normal angles (mean, median, % of
   pixels below 11.25 / 22.5 / 30 degrees) of the four runs; "-" where the run has no normals output,
@@ -178,37 +181,69 @@ def check_run_config(run_dir: Path, modality: str, normals: bool) -> str | None:
 
 
 # ----------------------------------------------------------------------------- tables as data
-def table1(summaries: list[dict | None]) -> dict:
-    """{object: [row per TABLE1_ROWS: {"ours": {...} | None, "paper": {...}}]}; ours None = missing."""
+def _seed_mean(values: list) -> dict | None:
+    """{"mean", "half_range", "n"} of the seeds' numbers that exist (None when none does); half_range
+    (max - min) / 2 is None for a single seed, so "mean ± half_range" spans every seed's value."""
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None
+    return {
+        "mean": sum(vals) / len(vals),
+        "half_range": (max(vals) - min(vals)) / 2 if len(vals) > 1 else None,
+        "n": len(vals),
+    }
+
+
+def _row_cells(seeds: list[dict | None]) -> dict | None:
+    """One Table 1 row's cells over the seeds: None when every seed's run is missing, else
+    {key: mean} plus "half_range" {key: ...} and "seeds" (the per-seed cells, None = missing)."""
+    present = [s for s in seeds if s is not None]
+    if not present:
+        return None
+    keys = (*NORMAL_KEYS, "add")
+    stats = {k: _seed_mean([s.get(k) for s in present]) for k in keys}
+    ours = {k: (st or {}).get("mean") for k, st in stats.items()}
+    return ours | {"half_range": {k: (st or {}).get("half_range") for k, st in stats.items()}, "seeds": seeds}
+
+
+def table1(groups: list[list[dict | None]]) -> dict:
+    """{object: [row per TABLE1_ROWS: {"row", "ours", "paper"}]} from one or more seeds' four runs.
+
+    ``groups[s][r]``: seed s's ``evaluate --json`` summary of row r (None = missing). ``ours`` is the
+    mean over the seeds that have the run (``_row_cells``); None = missing in every seed, {} = no
+    such object.
+    """
     out = {}
     for name in TABLE1_OBJECTS:
         rows = []
-        for (key, _mod, normals, *_), summ, paper in zip(TABLE1_ROWS, summaries, PAPER_TABLE1[name]):
-            ours = None
-            if summ is not None:
-                o = find_object(summ, name)
-                if o is not None:
-                    n = o.get("normals") if normals else None
-                    ours = {k: (n or {}).get(k) for k in NORMAL_KEYS} | {"add": o.get("add")}
+        for r, ((key, _mod, normals, *_), paper) in enumerate(zip(TABLE1_ROWS, PAPER_TABLE1[name])):
+            seeds = []
+            for summaries in groups:
+                summ = summaries[r]
+                o = None if summ is None else find_object(summ, name)
+                if summ is None:
+                    seeds.append(None)
+                elif o is None:
+                    seeds.append({})  # the run has no such object
                 else:
-                    ours = {}  # the run has no such object
-            rows.append({"row": key, "ours": ours, "paper": paper})
+                    n = o.get("normals") if normals else None
+                    seeds.append({k: (n or {}).get(k) for k in NORMAL_KEYS} | {"add": o.get("add")})
+            rows.append({"row": key, "ours": _row_cells(seeds), "paper": paper})
         out[name] = rows
     return out
 
 
-def table2(rgb: dict | None, ours: dict | None) -> dict:
-    """{object: {"rgb", "ours", "paper_gdr", "paper_ours"}} + "mean" over the objects both runs have."""
+def table2(rgb: list[dict | None], ours: list[dict | None]) -> dict:
+    """{object: {"rgb", "ours", "paper_gdr", "paper_ours"}} + "mean" over the objects both runs have;
+    ``rgb`` / ``ours``: the seeds' summaries of the two runs, averaged over the seeds that have them."""
     out = {}
     for name in TABLE2_OBJECTS:
-        a = find_object(rgb, name) if rgb else None
-        b = find_object(ours, name) if ours else None
-        out[name] = {
-            "rgb": None if a is None else a.get("ad"),
-            "ours": None if b is None else b.get("ad"),
-            "paper_gdr": PAPER_TABLE2[name]["gdr"],
-            "paper_ours": PAPER_TABLE2[name]["ours"],
-        }
+        cell = {}
+        for k, summaries in (("rgb", rgb), ("ours", ours)):
+            rows = [find_object(s, name) for s in summaries if s]
+            st = _seed_mean([r.get("ad") for r in rows if r is not None])
+            cell[k] = None if st is None else st["mean"]
+        out[name] = cell | {"paper_gdr": PAPER_TABLE2[name]["gdr"], "paper_ours": PAPER_TABLE2[name]["ours"]}
     mean = {}
     for k in ("rgb", "ours"):
         vals = [v[k] for v in out.values() if v[k] is not None]
@@ -235,9 +270,18 @@ def table3(doc: dict | None) -> dict:
     return out
 
 
+def tables_1_2(groups: list[list[dict | None]]) -> tuple[dict, dict]:
+    """Tables 1 and 2 from the seeds' four summaries each (Table 2: rows rgb and polrgb+phyn)."""
+    return table1(groups), table2([g[0] for g in groups], [g[3] for g in groups])
+
+
 # ----------------------------------------------------------------------------- text
 def _cell(ours: dict | None, key: str) -> str:
-    return MISSING if ours is None else _fmt(ours.get(key))
+    """``mean`` or, over two or more seeds, ``mean±half_range``; "missing" when no seed has the run."""
+    if ours is None:
+        return MISSING
+    half = (ours.get("half_range") or {}).get(key)
+    return _fmt(ours.get(key)) + ("" if half is None else f"±{_fmt(half)}")
 
 
 def table1_text(t1: dict, mode: str) -> str:
@@ -402,12 +446,15 @@ class Strict:
         return json.loads(ev.read_text())
 
 
-def strict_table1_runs(strict: Strict, dirs: list[Path]) -> tuple[list[dict | None], list[str]]:
+def strict_table1_runs(
+    strict: Strict, dirs: list[Path], prefix: str = ""
+) -> tuple[list[dict | None], list[str]]:
+    """One seed's four rows with detector boxes; ``prefix`` keeps each seed's files apart in WORK."""
     summaries, notes = [], []
     for (key, mod, normals, *_), d in zip(TABLE1_ROWS, dirs):
         try:
             summaries.append(
-                strict.evaluate(f"table1_{key}", d / "run" / "checkpoints" / "best.pt", d / "data")
+                strict.evaluate(f"table1_{prefix}{key}", d / "run" / "checkpoints" / "best.pt", d / "data")
             )
         except (FileNotFoundError, RunError) as e:
             summaries.append(None)
@@ -527,14 +574,17 @@ def build(args, work: Path | None) -> tuple[str, dict]:
     """All tables as text and as data, in the requested modes."""
     texts, data = [], {}
     modes = {"both": ("ppp", "strict"), "ppp": ("ppp",), "strict": ("strict",)}[args.mode]
-    dirs = args.table1 or []
+    groups = args.table1 or []  # one list of the four rows' folders per seed
     if "ppp" in modes:
         doc = {}
         notes: list[str] = []
-        if dirs:
-            summ, n1 = load_table1_runs(dirs)
-            notes += n1
-            doc["table1"], doc["table2"] = table1(summ), table2(summ[0], summ[3])
+        if groups:
+            summ = []
+            for dirs in groups:
+                s, n1 = load_table1_runs(dirs)
+                summ.append(s)
+                notes += n1
+            doc["table1"], doc["table2"] = tables_1_2(summ)
             texts += [table1_text(doc["table1"], PPP), table2_text(doc["table2"], PPP)]
         t3doc, n3 = load_table3(args.table3)
         notes += n3
@@ -554,10 +604,13 @@ def build(args, work: Path | None) -> tuple[str, dict]:
                     f"missing: {args.detector} (polar6d detect train, or make selfsup-cpu's DIR/detector)"
                 )
             else:
-                if dirs:
-                    summ, n1 = strict_table1_runs(strict, dirs)
-                    notes += n1
-                    doc["table1"], doc["table2"] = table1(summ), table2(summ[0], summ[3])
+                if groups:
+                    summ = []
+                    for i, dirs in enumerate(groups):
+                        s, n1 = strict_table1_runs(strict, dirs, "" if i == 0 else f"s{i}_")
+                        summ.append(s)
+                        notes += n1
+                    doc["table1"], doc["table2"] = tables_1_2(summ)
                     texts += [table1_text(doc["table1"], STRICT), table2_text(doc["table2"], STRICT)]
                 if args.table3 is not None:
                     t3doc, n3 = strict_table3(strict, args.table3)
@@ -574,9 +627,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--table1",
         nargs=4,
+        action="append",
         type=Path,
         metavar="DIR",
-        help="make teacher-cpu folders: rgb NORMALS=0, polrgb NORMALS=0, polrgb, polrgb+phyn",
+        help="make teacher-cpu folders: rgb NORMALS=0, polrgb NORMALS=0, polrgb, polrgb+phyn; "
+        "give it once per seed (SEED=...) to print the mean and half the range over the seeds",
     )
     ap.add_argument("--table3", type=Path, default=None, help="make selfsup-cpu's DIR/table3.json")
     ap.add_argument("--detector", type=Path, default=None, help="polar6d detect checkpoint (strict mode)")

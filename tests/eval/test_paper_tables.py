@@ -162,6 +162,27 @@ def test_ppp_tables_hold_our_numbers_beside_the_papers(runs, table3_json, capsys
     assert "strict" not in out
 
 
+def test_two_seeds_print_the_mean_and_half_the_range(runs, tmp_path, capsys):
+    """A second --table1 (the rows' SEED=1 runs, here base + 4): each cell is the seeds' mean ± half
+    their range, so both seeds' values lie at the interval's ends; Table 2 prints the means."""
+    seed1 = [
+        teacher_run(tmp_path / "s1", d.name, base + 4.0, mod, normals)
+        for d, base, mod, normals in zip(
+            runs, (0.0, 100.0, 200.0, 300.0), ("rgb", "polrgb", "polrgb", "polrgb+phyn"), (0, 0, 1, 1)
+        )
+    ]
+    out = run(capsys, ["--table1", *runs, "--table1", *seed1, "--mode", "ppp", "--json", tmp_path / "t.json"])
+    t1 = "Table 1 [PPP-compatible: GT boxes] cup"
+    # cup add: 301 and 305 -> 303 ± 2; normal mean 31.0 and 31.4 -> 31.2 ± 0.2; paper 97.2 unchanged
+    row = cells(out, t1, "PolRGB+PhyN")
+    assert row[1:3] == ["31.2±0.2", "4.5"] and row[-2:] == ["303.0±2.0", "97.2"]
+    assert cells(out, t1, "RGB")[-2:] == ["3.0±2.0", "91.1"]
+    assert cells(out, "Table 2 [PPP-compatible: GT boxes]", "knife") == ["17.0", "92.6", "317.0", "96.4"]
+    doc = json.loads((tmp_path / "t.json").read_text())["ppp"]["table1"]["fork"][0]["ours"]
+    assert doc["add"] == 6.0 and doc["half_range"]["add"] == 2.0
+    assert [s["add"] for s in doc["seeds"]] == [4.0, 8.0]
+
+
 def test_strict_without_detector_says_not_run(runs, table3_json, capsys):
     out = run(capsys, ["--table1", *runs, "--table3", table3_json])
     assert f"Tables 1-3 [{pt.STRICT}]: not run (no --detector)" in out
