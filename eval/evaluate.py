@@ -432,6 +432,9 @@ def evaluate_normals(
     the object's ROIs (every pixel counts once). Unmatched (extra) estimates and those matched to
     instances excluded by min_visib are ignored.
     Adds ``normals`` to each object of ``result.summary`` (and the mean over objects) and returns them.
+    A ROI file whose normals are all zero comes from a model without a normals output (``predict``
+    writes zeros then): its angle statistics are NaN (null in JSON, "-" in tables) with ``n_px`` 0,
+    instead of every pixel counting as a 180-degree miss; the mask IoU is still computed.
     """
     from tqdm import tqdm
 
@@ -441,6 +444,7 @@ def evaluate_normals(
     ious: dict[int, list[float]] = defaultdict(list)
     normal_cache: dict[tuple[int, int], np.ndarray] = {}
     matched = [r for r in result.instances if r.est_index >= 0]
+    has_normals = bool(np.any(roi.normals))
     for r in tqdm(matched, desc="normals", unit="roi", disable=not progress):
         g, i = r.gt, r.est_index
         key = (g.scene_id, g.im_id)
@@ -457,7 +461,8 @@ def evaluate_normals(
         box = roi.roi_xyxy[i]
         n_gt = resample_nearest(n_img, box)
         m_gt = resample_nearest(m_img > 0, box, fill=False)
-        angles[g.obj_id].append(metrics.angles_in_mask(roi.normals[i].astype(np.float64), n_gt, m_gt))
+        if has_normals:
+            angles[g.obj_id].append(metrics.angles_in_mask(roi.normals[i].astype(np.float64), n_gt, m_gt))
         ious[g.obj_id].append(metrics.mask_iou(roi.mask[i].astype(np.float32), m_gt))
 
     out: dict[int, dict] = {}

@@ -495,6 +495,23 @@ def test_cli_roi_normal_metrics(tmp_path, capsys):
     assert n["mask_iou_mean"] == pytest.approx(36 / 44, rel=1e-12)
     assert "normal angles" in captured.out
 
+    # a model without a normals output (predict writes zero normals): no angle statistics, not 180-degree
+    # misses; the mask IoU is still scored
+    write_roi_npz(
+        tmp_path / "pred_roi.npz",
+        scene_id=[0, 0],
+        im_id=[0, 0],
+        obj_id=[1, 1],
+        roi_xyxy=[box, [0, 0, 10, 10]],
+        normals=np.zeros((2, 64, 64, 3)),
+        mask=np.stack([m_pred, np.zeros((64, 64))]),
+    )
+    rc = main(["evaluate", "--data", str(root), "--results", str(csv), "--roi", "--json", str(out_json)])
+    assert rc == 0, capsys.readouterr().err
+    n = json.loads(out_json.read_text())["objects"]["1"]["normals"]
+    assert n["n_px"] == 0 and n["mean"] is None and n["pct_30"] is None
+    assert n["mask_iou_mean"] == pytest.approx(36 / 44, rel=1e-12)
+
     # a missing GT normal map is named
     frame_path(root, "test", 0, "normal", 0).unlink()
     rc, err = _run_err(["--data", str(root), "--results", str(csv), "--roi", "--json", str(out_json)], capsys)
