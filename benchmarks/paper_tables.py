@@ -47,10 +47,11 @@ machine (it runs nothing itself): ``scenes/paper_six.yaml`` (1000 train + 100 te
 ROI, batch 8, Adam 2e-4, 200 epochs) for the four Table 1 rows, each predicted with GT boxes and
 evaluated, the detector, the Table 3 stages of ``make selfsup-cpu`` on ``scenes/capture_like.yaml``
 (the student is ``student-cpu`` at the teacher's 256 px ROI: there is no paper-scale student preset),
-and last this script in both modes. Expected time on one H100 with 16 CPU cores: about 8-12 hours,
-**estimated, not measured** (no GPU run was made for it): rendering about 2 h on the CPU cores
-(2.7-3.5 s per 320x256 32-spp frame on 2 cores scaled by 15x the pixel-samples and by 1/8 for 16
-cores, about 5-7 s per frame for the 1100 + 300 frames); each teacher about 1-2 h (200 epochs of
+and last this script in both modes. Expected time on one H100 with 16 CPU cores: about 11-16 hours,
+**estimated, not measured** (no GPU run was made for it): rendering about 5-6 h on the CPU cores
+(7.7 s per 320x256 32-spp frame on 2 cores, the fresh 575-frame render of scenes/teacher_cpu.yaml,
+scaled by 15x the pixel-samples and by 1/8 for 16 cores: about 14 s per frame for the 1100 + 300
+frames); each teacher about 1-2 h (200 epochs of
 about 5000 crops = 1M crops at an assumed 150-300 crops/s for two ResNet-34 encoders, decoder and
 Patch-PnP at batch 8, data loading included), so 4-8 h for the four rows; detector, students,
 fine-tuning and the predictions under 1 h. Measure one teacher epoch first and scale.
