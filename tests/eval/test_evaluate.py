@@ -461,15 +461,19 @@ def test_cli_roi_normal_metrics(tmp_path, capsys):
     csv = tmp_path / "pred.csv"
     ests = [est(0, 0, 1, 0.9, I3, z(501)), est(0, 0, 1, 0.1, I3, z(900))]  # the second one is extra
     write_bop_results(csv, ests)
-    write_roi_npz(
-        tmp_path / "pred_roi.npz",
-        scene_id=[0, 0],
-        im_id=[0, 0],
-        obj_id=[1, 1],
-        roi_xyxy=[box, [0, 0, 10, 10]],
-        normals=np.stack([n_pred, np.tile([1.0, 0, 0], (64, 64, 1))]),
-        mask=np.stack([m_pred, np.zeros((64, 64))]),
-    )
+
+    def write_roi(normals):  # row-aligned with the CSV: the matched estimate, then the extra one
+        write_roi_npz(
+            tmp_path / "pred_roi.npz",
+            scene_id=[0, 0],
+            im_id=[0, 0],
+            obj_id=[1, 1],
+            roi_xyxy=[box, [0, 0, 10, 10]],
+            normals=normals,
+            mask=np.stack([m_pred, np.zeros((64, 64))]),
+        )
+
+    write_roi(np.stack([n_pred, np.tile([1.0, 0, 0], (64, 64, 1))]))
     out_json = tmp_path / "s.json"
     rc = main(
         [
@@ -497,15 +501,7 @@ def test_cli_roi_normal_metrics(tmp_path, capsys):
 
     # a model without a normals output (predict writes zero normals): no angle statistics, not 180-degree
     # misses; the mask IoU is still scored
-    write_roi_npz(
-        tmp_path / "pred_roi.npz",
-        scene_id=[0, 0],
-        im_id=[0, 0],
-        obj_id=[1, 1],
-        roi_xyxy=[box, [0, 0, 10, 10]],
-        normals=np.zeros((2, 64, 64, 3)),
-        mask=np.stack([m_pred, np.zeros((64, 64))]),
-    )
+    write_roi(np.zeros((2, 64, 64, 3)))
     rc = main(["evaluate", "--data", str(root), "--results", str(csv), "--roi", "--json", str(out_json)])
     assert rc == 0, capsys.readouterr().err
     n = json.loads(out_json.read_text())["objects"]["1"]["normals"]
