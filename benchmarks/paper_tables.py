@@ -183,16 +183,13 @@ def check_run_config(run_dir: Path, modality: str, normals: bool) -> str | None:
 
 # ----------------------------------------------------------------------------- tables as data
 def _seed_mean(values: list) -> dict | None:
-    """{"mean", "half_range", "n"} of the seeds' numbers that exist (None when none does); half_range
+    """{"mean", "half_range"} of the seeds' numbers that exist (None when none does); half_range
     (max - min) / 2 is None for a single seed, so "mean ± half_range" spans every seed's value."""
     vals = [v for v in values if v is not None]
     if not vals:
         return None
-    return {
-        "mean": sum(vals) / len(vals),
-        "half_range": (max(vals) - min(vals)) / 2 if len(vals) > 1 else None,
-        "n": len(vals),
-    }
+    half = (max(vals) - min(vals)) / 2 if len(vals) > 1 else None
+    return {"mean": sum(vals) / len(vals), "half_range": half}
 
 
 def _row_cells(seeds: list[dict | None]) -> dict | None:
@@ -220,15 +217,12 @@ def table1(groups: list[list[dict | None]]) -> dict:
         for r, ((key, _mod, normals, *_), paper) in enumerate(zip(TABLE1_ROWS, PAPER_TABLE1[name])):
             seeds = []
             for summaries in groups:
-                summ = summaries[r]
-                o = None if summ is None else find_object(summ, name)
-                if summ is None:
-                    seeds.append(None)
-                elif o is None:
-                    seeds.append({})  # the run has no such object
-                else:
-                    n = o.get("normals") if normals else None
-                    seeds.append({k: (n or {}).get(k) for k in NORMAL_KEYS} | {"add": o.get("add")})
+                o = None if summaries[r] is None else find_object(summaries[r], name)
+                if o is None:  # None: the run is missing; {}: the run has no such object
+                    seeds.append(None if summaries[r] is None else {})
+                    continue
+                n = o.get("normals") if normals else None
+                seeds.append({k: (n or {}).get(k) for k in NORMAL_KEYS} | {"add": o.get("add")})
             rows.append({"row": key, "ours": _row_cells(seeds), "paper": paper})
         out[name] = rows
     return out
@@ -271,9 +265,16 @@ def table3(doc: dict | None) -> dict:
     return out
 
 
-def tables_1_2(groups: list[list[dict | None]]) -> tuple[dict, dict]:
-    """Tables 1 and 2 from the seeds' four summaries each (Table 2: rows rgb and polrgb+phyn)."""
-    return table1(groups), table2([g[0] for g in groups], [g[3] for g in groups])
+def tables_1_2(groups: list[list[Path]], load) -> tuple[dict, dict, list[str]]:
+    """Tables 1 and 2 (Table 2: rows rgb and polrgb+phyn) and the notes, from the seeds' four folders
+    each; ``load(seed_index, dirs)`` -> (the four summaries, notes)."""
+    summaries, notes = [], []
+    for i, dirs in enumerate(groups):
+        summ, n = load(i, dirs)
+        summaries.append(summ)
+        notes += n
+    t2 = table2([g[0] for g in summaries], [g[3] for g in summaries])
+    return table1(summaries), t2, notes
 
 
 # ----------------------------------------------------------------------------- text
@@ -580,12 +581,8 @@ def build(args, work: Path | None) -> tuple[str, dict]:
         doc = {}
         notes: list[str] = []
         if groups:
-            summ = []
-            for dirs in groups:
-                s, n1 = load_table1_runs(dirs)
-                summ.append(s)
-                notes += n1
-            doc["table1"], doc["table2"] = tables_1_2(summ)
+            doc["table1"], doc["table2"], n1 = tables_1_2(groups, lambda _i, dirs: load_table1_runs(dirs))
+            notes += n1
             texts += [table1_text(doc["table1"], PPP), table2_text(doc["table2"], PPP)]
         t3doc, n3 = load_table3(args.table3)
         notes += n3
@@ -606,12 +603,10 @@ def build(args, work: Path | None) -> tuple[str, dict]:
                 )
             else:
                 if groups:
-                    summ = []
-                    for i, dirs in enumerate(groups):
-                        s, n1 = strict_table1_runs(strict, dirs, "" if i == 0 else f"s{i}_")
-                        summ.append(s)
-                        notes += n1
-                    doc["table1"], doc["table2"] = tables_1_2(summ)
+                    doc["table1"], doc["table2"], n1 = tables_1_2(
+                        groups, lambda i, dirs: strict_table1_runs(strict, dirs, "" if i == 0 else f"s{i}_")
+                    )
+                    notes += n1
                     texts += [table1_text(doc["table1"], STRICT), table2_text(doc["table2"], STRICT)]
                 if args.table3 is not None:
                     t3doc, n3 = strict_table3(strict, args.table3)

@@ -58,9 +58,14 @@ def masked_iou(a: torch.Tensor, b: torch.Tensor, keep: torch.Tensor) -> torch.Te
 
     Shape: a, b, keep (B, H, W) bool -> (B,).
     """
-    inter = (a & b & keep).flatten(1).sum(1).float()
-    union = ((a | b) & keep).flatten(1).sum(1).float()
-    return torch.where(union > 0, inter / union.clamp_min(1.0), torch.zeros_like(union))
+    return _ratio_or_zero(
+        (a & b & keep).flatten(1).sum(1).float(), ((a | b) & keep).flatten(1).sum(1).float()
+    )
+
+
+def _ratio_or_zero(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
+    """num / den per sample, 0 where den is 0 (pixel counts). Shape: (B,), (B,) -> (B,)."""
+    return torch.where(den > 0, num / den.clamp_min(1.0), torch.zeros_like(num))
 
 
 def mask_coverage(teacher_visible: torch.Tensor, rendered: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
@@ -69,8 +74,7 @@ def mask_coverage(teacher_visible: torch.Tensor, rendered: torch.Tensor, keep: t
     object it barely segments) is no target for the mask term: matching it would shrink the student's
     silhouette, i.e. push the object away. Shape: (B, H, W) bool x3 -> (B,)."""
     num = (teacher_visible & keep).flatten(1).sum(1).float()
-    den = (rendered & keep).flatten(1).sum(1).float()
-    return torch.where(den > 0, num / den.clamp_min(1.0), torch.zeros_like(num))
+    return _ratio_or_zero(num, (rendered & keep).flatten(1).sum(1).float())
 
 
 def self_consistency_weight(iou: torch.Tensor, lo: float = 0.5, hi: float = 0.9) -> torch.Tensor:
