@@ -40,11 +40,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run as a file from anywhere: the repository's packages first
 
 from datagen.reader import DatasetReader  # noqa: E402
-from training.config import LossConfig  # noqa: E402
+from eval.tables import _render  # noqa: E402
 from training.data import PoseDataset, collate  # noqa: E402
 from training.losses import supervised_losses, total_loss  # noqa: E402
 from training.modalities import assemble_inputs  # noqa: E402
 from training.models.heads import PatchPnP  # noqa: E402
+from training.models.teacher import pnp_input  # noqa: E402
 from training.predict import decode_pose, load_model, pose_errors  # noqa: E402
 
 # batch fields the losses, decoding and scoring read
@@ -82,14 +83,10 @@ def cache_maps(model, cfg, obj_ids: list[int], data: Path, split: str, dzi: bool
 
 def head_inputs(d: dict, kind: str) -> torch.Tensor:
     """Patch-PnP's input for ``kind`` in pred | pred_masked | gt. Shape: -> (N, 8 or 9, O, O)."""
-    ext = d["extent_m"][:, :, None, None]
     if kind == "gt":
-        mask, nocs, normals = d["mask_visib"], d["nocs"], d["normals"]
-    else:
-        nocs, normals = d["p_nocs"], d["p_normals"]
-        mask = d["p_mask"] if kind == "pred_masked" else torch.ones_like(d["p_mask"])
-    maps = [(nocs - 0.5) * ext * mask, d["coords2d"], normals * mask]
-    return torch.cat(maps + ([mask] if kind != "pred" else []), 1)
+        return pnp_input(d["nocs"], d["extent_m"], d["coords2d"], d["normals"], d["mask_visib"])
+    mask = d["p_mask"] if kind == "pred_masked" else None
+    return pnp_input(d["p_nocs"], d["extent_m"], d["coords2d"], d["p_normals"], mask)
 
 
 def refit_head(tr: dict, kind: str, model, cfg, steps: int, batch: int, seed: int = 0) -> PatchPnP:
@@ -102,13 +99,12 @@ def refit_head(tr: dict, kind: str, model, cfg, steps: int, batch: int, seed: in
     opt = torch.optim.Adam(pnp.parameters(), lr=1e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     g = torch.Generator().manual_seed(seed)
-    loss_cfg = LossConfig(**{k: getattr(cfg.loss, k) for k in ("w_rot", "w_center", "w_z")})
     for _ in range(steps):
         idx = torch.randint(0, x.shape[0], (batch,), generator=g)
         b = {k: v[idx] for k, v in tr.items()}
         rot6d, site = pnp(x[idx], b["obj_index"])
         terms = supervised_losses({"rot6d": rot6d, "site": site}, b, use_normals=False)
-        loss, _ = total_loss(terms, loss_cfg)
+        loss, _ = total_loss(terms, cfg.loss)  # the pose terms at the checkpoint's weights
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -219,9 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         cells += [f"{r['objects'][o]['ad_gt_t']:.0f}/{r['objects'][o]['ad']:.0f}" for o in objs]
         body.append(cells)
-    widths = [max(len(x[i]) for x in [header, *body]) for i in range(len(header))]
-    for line in [header, *body]:
-        print("  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths))))
+    print(_render(header, body, footer=False))
     fb = rows[("PnP pred NOCS", "test")]["fallbacks"]
     print(f"PnP pred NOCS fell back to the own head for {fb} of {len(te['obj_id'])} test crops")
     if a.json is not None:

@@ -199,11 +199,29 @@ class PPPNet(nn.Module):
             p = self.prior_stem(inputs["priors"], inputs["valid_in"])
             feats = [torch.cat(ab, 1) for ab in zip(feats, self.prior_encoder(p), strict=True)]
         out = self.geometry(self.decoder(feats), obj_index)
-        xyz = (out["nocs"] - 0.5) * extent_m.to(out["nocs"].dtype)[:, :, None, None]
-        maps = [xyz, coords2d.to(xyz.dtype)] + ([out["normals"]] if self.cfg.use_normals else [])
-        pnp_in = scale_grad(torch.cat(maps, 1), self.cfg.pnp_input_grad)
+        pnp_in = pnp_input(out["nocs"], extent_m, coords2d, out.get("normals"))
+        pnp_in = scale_grad(pnp_in, self.cfg.pnp_input_grad)
         out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index)
         return out
+
+
+def pnp_input(
+    nocs: torch.Tensor,
+    extent_m: torch.Tensor,
+    coords2d: torch.Tensor,
+    normals: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Patch-PnP's input maps: [(nocs - 0.5) * extent (object coordinates about the box centre, m),
+    coords2d, normals]; with ``mask`` the object maps are multiplied by it and it is appended.
+
+    Shape: nocs (B, 3, O, O), extent_m (B, 3), coords2d (B, 2, O, O), normals (B, 3, O, O),
+    mask (B, 1, O, O) -> (B, 5 [+ 3] [+ 1], O, O).
+    """
+    m = 1.0 if mask is None else mask
+    xyz = (nocs - 0.5) * extent_m.to(nocs.dtype)[:, :, None, None] * m
+    maps = [xyz, coords2d.to(xyz.dtype)] + ([normals * m] if normals is not None else [])
+    return torch.cat(maps + ([mask] if mask is not None else []), 1)
 
 
 def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
