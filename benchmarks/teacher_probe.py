@@ -41,75 +41,30 @@ sys.path.insert(0, str(REPO))  # run as a file from anywhere: the repository's p
 
 from datagen.reader import DatasetReader  # noqa: E402
 from eval.tables import _render  # noqa: E402
-from training.data import PoseDataset, collate  # noqa: E402
-from training.losses import supervised_losses, total_loss  # noqa: E402
-from training.modalities import assemble_inputs  # noqa: E402
-from training.models.heads import PatchPnP  # noqa: E402
-from training.models.teacher import pnp_input  # noqa: E402
+from training.data import PoseDataset  # noqa: E402
+from training.head_refit import REFIT_MODEL_POINTS, HeadRefit, cache_maps, head_inputs, new_head  # noqa: E402
+from training.losses import supervised_losses  # noqa: E402
 from training.predict import decode_pose, load_model, pose_errors  # noqa: E402
 
-# batch fields the losses, decoding and scoring read
-KEEP = (
-    "coords2d", "obj_index", "obj_id", "extent_m", "model_points_m", "sym_R", "sym_count", "K",
-    "roi_center_px", "roi_size_px", "diameter_m", "R_cam_obj", "t_cam_obj_m", "rot6d_allo", "site",
-    "nocs", "normals", "mask_visib", "image_wh",
-)  # fmt: skip
 
-
-def cache_maps(model, cfg, obj_ids: list[int], data: Path, split: str, dzi: bool, batch: int = 32) -> dict:
-    """The frozen model's outputs and the GT targets of every GT crop of ``split`` (``dzi``: one DZI
-    draw per crop, else the test-time ROI).
-
-    Shape: -> {field: (N, ...)} with p_nocs, p_normals (N, 3, O, O), p_mask (N, 1, O, O), p_rot6d (N, 6),
-    p_site (N, 3) beside the ``KEEP`` fields.
-    """
+def probe_maps(model, cfg, obj_ids: list[int], data: Path, split: str, dzi: bool) -> dict:
+    """``cache_maps`` of every GT crop of ``split`` (``dzi``: one DZI draw per crop, else the test ROI)."""
     m = cfg.model
     ds = PoseDataset(
         data, split, modality=m.modality, input_res=m.input_size, output_res=m.output_size,
-        train=dzi, augment=False, obj_ids=obj_ids, n_model_points=500,
+        train=dzi, augment=False, obj_ids=obj_ids, n_model_points=REFIT_MODEL_POINTS,
     )  # fmt: skip
-    parts = []
-    for i in range(0, len(ds), batch):
-        b = assemble_inputs(collate([ds[j] for j in range(i, min(i + batch, len(ds)))]), m.modality)
-        with torch.no_grad():
-            o = model(b, b["coords2d"], b["obj_index"], b["extent_m"])
-        rec = {k: b[k] for k in KEEP}
-        rec |= {"p_nocs": o["nocs"].float(), "p_mask": o["mask"].float()}
-        rec |= {"p_rot6d": o["rot6d"].float(), "p_site": o["site"].float()}
-        rec["p_normals"] = o["normals"].float() if "normals" in o else torch.zeros_like(o["nocs"])
-        parts.append(rec)
-    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    return cache_maps(model, ds, m.modality)
 
 
-def head_inputs(d: dict, kind: str) -> torch.Tensor:
-    """Patch-PnP's input for ``kind`` in pred | pred_masked | gt. Shape: -> (N, 8 or 9, O, O)."""
-    if kind == "gt":
-        return pnp_input(d["nocs"], d["extent_m"], d["coords2d"], d["normals"], d["mask_visib"])
-    mask = d["p_mask"] if kind == "pred_masked" else None
-    return pnp_input(d["p_nocs"], d["extent_m"], d["coords2d"], d["p_normals"], mask)
-
-
-def refit_head(tr: dict, kind: str, model, cfg, steps: int, batch: int, seed: int = 0) -> PatchPnP:
+def refit_head(tr: dict, kind: str, model, cfg, steps: int, batch: int, seed: int = 0):
     """A fresh Patch-PnP (the model's sizes and SITE offsets) trained on the cached train maps."""
-    m = cfg.model
-    x = head_inputs(tr, kind)
-    torch.manual_seed(seed)
-    pnp = PatchPnP(x.shape[1], m.output_size, m.pnp_channels, tuple(m.pnp_fc), m.num_classes)
-    pnp.set_site_mean(model.pnp.site_mean)
-    opt = torch.optim.Adam(pnp.parameters(), lr=1e-3)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    g = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        idx = torch.randint(0, x.shape[0], (batch,), generator=g)
-        b = {k: v[idx] for k, v in tr.items()}
-        rot6d, site = pnp(x[idx], b["obj_index"])
-        terms = supervised_losses({"rot6d": rot6d, "site": site}, b, use_normals=False)
-        loss, _ = total_loss(terms, cfg.loss)  # the pose terms at the checkpoint's weights
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    return pnp.eval()
+    x = head_inputs(tr, kind, cfg.model.use_normals)
+    head = new_head(cfg.model, x.shape[1], model.pnp.site_mean, seed)
+    refit = HeadRefit(head, x, tr, cfg.loss, steps, batch, lr=1e-3, seed=seed)
+    while refit.step < steps:
+        refit.train_step()
+    return head.eval()
 
 
 def pnp_ransac(d: dict, nocs: torch.Tensor, mask: torch.Tensor, lo_mm: dict, size_mm: dict, fallback, px=3.0):
@@ -172,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     tr_split, te_split = a.splits
     splits = {
-        "train": cache_maps(model, cfg, ck["obj_ids"], a.data, tr_split, dzi=True),
-        "test": cache_maps(model, cfg, ck["obj_ids"], a.data, te_split, dzi=False),
+        "train": probe_maps(model, cfg, ck["obj_ids"], a.data, tr_split, dzi=True),
+        "test": probe_maps(model, cfg, ck["obj_ids"], a.data, te_split, dzi=False),
     }
     counts = ", ".join(f"{len(v['obj_id'])} {s}" for s, v in splits.items())
     print(f"cached {counts} crops in {time.time() - t0:.0f} s")
@@ -192,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         pnp = refit_head(splits["train"], kind, model, cfg, a.steps, a.batch)
         for s, d in splits.items():
             with torch.no_grad():
-                rot6d, site = pnp(head_inputs(d, kind), d["obj_index"])
+                rot6d, site = pnp(head_inputs(d, kind, cfg.model.use_normals), d["obj_index"])
             rows[(label, s)] = score(d, *decode_pose({"rot6d": rot6d, "site": site}, d), rot6d)
         print(f"{label}: {time.time() - t0:.0f} s")
     te = splits["test"]

@@ -36,6 +36,7 @@ ARCH_KEYS = (
     "norm",
     "pnp_channels",
     "pnp_fc",
+    "pnp_masked",
 )
 
 
@@ -176,6 +177,10 @@ def _weights_only_reason(e: pickle.UnpicklingError) -> str:
     return _first_line(e)
 
 
+# architecture keys added after checkpoints were first written: a file without one has this value
+_ARCH_DEFAULTS = {"pnp_masked": False}
+
+
 def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:
     """Raise CheckpointError naming every architecture key (and the preset) that differs."""
     diffs = []
@@ -185,7 +190,7 @@ def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:
         )
     cm, m = ckpt_config.get("model", {}), config.get("model", {})
     for k in ARCH_KEYS:
-        if cm.get(k) != m.get(k):
+        if cm.get(k, _ARCH_DEFAULTS.get(k)) != m.get(k, _ARCH_DEFAULTS.get(k)):
             diffs.append(f"model.{k}: checkpoint {cm.get(k)!r} vs requested {m.get(k)!r}")
     if diffs:
         raise CheckpointError("checkpoint does not match the requested model: " + "; ".join(diffs), str(path))

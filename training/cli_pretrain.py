@@ -183,8 +183,12 @@ def run(args) -> int:
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
     if trainer.dist.main:
+        refit = summary.get("refit")
+        took = ""
+        if refit is not None:
+            took = f", head refit {refit['score']} ({'best.pt' if refit['best'] else 'refit.pt, not better'})"
         print(
-            f"pretrain: {summary['step']} steps, epoch {summary['epoch']}, best {summary['best']}; "
+            f"pretrain: {summary['step']} steps, epoch {summary['epoch']}, best {summary['best']}{took}; "
             f"run in {args.out}"
         )
     return 0

@@ -148,6 +148,12 @@ class ModelConfig(_Section):
     pnp_fc: Annotated[tuple[Positive, Positive], BeforeValidator(_tuple)] = Field(
         (1024, 256), description="hidden sizes of the Patch-PnP fully connected layers."
     )
+    pnp_masked: bool = Field(
+        False,
+        description="Patch-PnP reads the object maps multiplied by the predicted mask, the mask appended "
+        "as a channel (their background is never supervised); a head refit (train.head_refit_steps) "
+        "always sets it.",
+    )
     pnp_input_grad: float = Field(
         1.0,
         ge=0.0,
@@ -278,6 +284,18 @@ class TrainConfig(_Section):
         description="start from this checkpoint's weights (same model; optimiser, step and schedule start "
         "afresh), e.g. a student trained further on other data.",
     )
+    head_refit_steps: int = Field(
+        0,
+        ge=0,
+        description="after the schedule, train a fresh masked Patch-PnP (model.pnp_masked) alone on the "
+        "frozen best network's maps of the training crops for this many steps (0 = off); best.pt takes "
+        "it when the val split scores it higher (always without a val split).",
+    )
+    head_refit_batch: int = Field(32, ge=1, description="crops per head-refit step.")
+    head_refit_lr: float = Field(1e-3, gt=0, description="Adam lr of the head refit (cosine to 0).")
+    head_refit_draws: int = Field(
+        1, ge=1, description="DZI draws of each training crop cached for the head refit."
+    )
     augment: bool = Field(True, description="colour + DZI augmentation on the training split.")
     objects: Annotated[tuple[int, ...] | None, BeforeValidator(_tuple), AfterValidator(_obj_ids)] = Field(
         None,
@@ -293,6 +311,13 @@ class PretrainConfig(_Section):
     loss: LossConfig = Field(default_factory=LossConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
+
+    @model_validator(mode="after")
+    def _refit_needs_a_teacher(self) -> PretrainConfig:
+        if self.train.head_refit_steps and self.model.kind != "teacher":
+            kind = self.model.kind
+            raise _Invalid("train.head_refit_steps", f"a {kind} has no Patch-PnP to refit; set it to 0")
+        return self
 
 
 class FinetuneConfig(_Section):
@@ -470,8 +495,18 @@ def _cpu_small() -> PretrainConfig:
         # a small net from scratch and few steps: Adam 1e-3 (PPP-Net's 2e-4 is for ImageNet-initialised
         # ResNet-34s over 200 epochs); at 1e-3, 16 fixed crops overfit in 200 steps
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=50),
-        # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core
-        train=TrainConfig(batch_size=8, epochs=20, max_steps=1500, workers=1, log_every=10, ckpt_every=200),
+        # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core; then the
+        # Patch-PnP refit on the frozen maps (3000 x 32 crops: test ad_gt_t 18.7 -> 41.3 % measured)
+        train=TrainConfig(
+            batch_size=8,
+            epochs=20,
+            max_steps=1500,
+            workers=1,
+            log_every=10,
+            ckpt_every=200,
+            head_refit_steps=3000,
+            head_refit_batch=32,
+        ),  # fmt: skip
     )
 
 
@@ -490,6 +525,7 @@ def _student_cpu() -> PretrainConfig:
     # the lightweight student at cpu-small's ROI and budget: one fused encoder, no decoder, no Patch-PnP
     # (its outputs and targets are the teacher's rot6d + SITE)
     changes = {"model.kind": "student", "model.use_normals": False, "model.pnp_input_grad": 1.0}
+    changes["train.head_refit_steps"] = 0  # no Patch-PnP to refit
     return _variant(_cpu_small(), "student-cpu", changes)
 
 
@@ -523,6 +559,7 @@ def _tiny() -> PretrainConfig:
         "train.workers": 0,
         "train.log_every": 1,
         "train.ckpt_every": 1000,
+        "train.head_refit_steps": 0,
     }
     return _variant(_cpu_small(), "tiny", changes)
 

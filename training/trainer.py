@@ -12,7 +12,8 @@ restarts the epoch's sampler at that position, so an interrupted + resumed run t
 as an uninterrupted one.
 
 Run directory: ``config.json`` (resolved), ``metrics.jsonl`` (one line per logged step),
-``tb/`` (TensorBoard), ``checkpoints/last.pt`` and ``checkpoints/best.pt``.
+``tb/`` (TensorBoard), ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (and, with
+``train.head_refit_steps``, ``checkpoints/refit.pt`` with its caches ``refit_maps.pt`` / ``refit_last.pt``).
 
 ``best.pt``: with a ``val`` split, the highest validation ADD(-S) recall (ties broken by the lower mean
 ADD(-S) error); without one, the lowest training loss averaged over the last ``loss_window`` steps.
@@ -36,19 +37,21 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from datagen.layout import atomic_write_bytes, read_models_info, to_json_bytes
+from datagen.layout import atomic_write_bytes, atomic_write_with, read_models_info, to_json_bytes
 
 from . import data as tdata
 from .checkpoint import (
     CheckpointError,
     check_compatible,
     load_checkpoint,
+    load_weights_only,
     resume_from,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from .config import OptimConfig, PretrainConfig, to_dict
+from .head_refit import REFIT_MODEL_POINTS, HeadRefit, cache_maps, head_inputs, new_head
 from .losses import check_finite, supervised_losses, total_loss
 from .modalities import assemble_inputs
 from .models import build_model
@@ -380,14 +383,129 @@ class Trainer:
         self.save("last.pt")
         if not self.validated:  # a run shorter than an epoch still gets a best.pt
             self._validate_and_keep_best()
+        refit = None
+        if t.head_refit_steps and self.step >= self.total_steps and not self._stopped():
+            refit = self._refit_head()
         if self.writer is not None:
             self.writer.close()
         if self.dist.main:
             plot_curves(self.run_dir)
-        return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last}
+        return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last, "refit": refit}
 
-    def _stopped(self) -> bool:
-        return self.stop_after is not None and self.step >= self.stop_after
+    def _stopped(self, extra_steps: int = 0) -> bool:
+        return self.stop_after is not None and self.step + extra_steps >= self.stop_after
+
+    # ------------------------------------------------------------------------------- head refit
+
+    def _refit_head(self) -> dict | None:
+        """``train.head_refit_steps``: a fresh masked Patch-PnP trained on best.pt's frozen maps
+        (``training.head_refit``). Writes checkpoints/refit.pt (the refitted model, with its val score)
+        and makes it best.pt when it scores higher (always without a val split). Resumable: the
+        maps are cached in checkpoints/refit_maps.pt and the head's state in refit_last.pt; a
+        ``stop_after`` counts its steps after the schedule's. Returns {"score", "best"} (its val score,
+        whether best.pt is the refit), None on a non-main rank or when stopped before its end."""
+        try:
+            return self._refit_head_main() if self.dist.main else None
+        finally:
+            if self.dist.world > 1:  # the other ranks wait for rank 0's refit
+                dist.barrier()
+
+    def _refit_head_main(self) -> dict | None:
+        t, m = self.cfg.train, self.cfg.model
+        done, last = self.ckpt_dir / "refit.pt", self.ckpt_dir / "refit_last.pt"
+        best = load_checkpoint(self.ckpt_dir / "best.pt")
+        if best.get("refit_from_step") is not None:  # best.pt is already a refit: refit what it refitted
+            from_step = int(best["refit_from_step"])
+        else:
+            from_step = int(best["step"])
+        if done.is_file() and load_checkpoint(done).get("refit_from_step") != from_step:
+            done.unlink()  # refitted on another best.pt (the schedule was extended): start again
+        if not done.is_file():
+            if best.get("refit_from_step") is not None:
+                raise CheckpointError("best.pt is a head refit but refit.pt is gone; retrain", str(done))
+            self.model.load_state_dict(best["model"])
+            maps = self._refit_maps(from_step)
+            x = head_inputs(maps, "pred_masked", m.use_normals)
+            head = new_head(m, x.shape[1], self.model.pnp.site_mean.cpu(), t.seed)
+            refit = HeadRefit(head, x, maps, self.cfg.loss, t.head_refit_steps, t.head_refit_batch,
+                              t.head_refit_lr, t.seed)  # fmt: skip
+            if last.is_file():
+                saved = load_weights_only(last, "a head-refit state")
+                if saved.get("from_step") == from_step:
+                    refit.load_state_dict(saved)
+            if not self._train_refit(refit, last, from_step):
+                return None
+            self.model.pnp = head.to(self.device)
+            m.pnp_masked = True  # the saved config describes the refitted head
+            self.model.cfg = self.model.cfg.model_copy(update={"pnp_masked": True})
+            val = self.validate()
+            if val is not None:
+                self._log_val({f"refit_{k}": v for k, v in val.items()})
+            state = self.state_dict() | {"optimizer": refit.opt.state_dict()}
+            state["refit_score"] = None if val is None else [val["add_s_recall"], -val["add_s_mean_m"]]
+            state["refit_from_step"] = from_step
+            save_checkpoint(done, state)
+        refitted = load_checkpoint(done)
+        score = refitted.get("refit_score")
+        taken = score is None or self.best is None or list(score) > list(self.best)
+        if taken:
+            save_checkpoint(self.ckpt_dir / "best.pt", {k: v for k, v in refitted.items() if k != "format"})
+        return {"score": score, "best": taken}
+
+    def _train_refit(self, refit: HeadRefit, last: Path, from_step: int) -> bool:
+        """Run ``refit`` to its end (or ``stop_after``), saving its state to ``last``; True when done."""
+        t = self.cfg.train
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=refit.steps, initial=refit.step, desc="head refit", unit="step",
+                       dynamic_ncols=True)  # fmt: skip
+        try:
+            while refit.step < refit.steps and not self._stopped(refit.step):
+                rec = refit.train_step()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{rec['loss']:.4f}")
+                if refit.step % t.log_every == 0 or refit.step == refit.steps:
+                    rec = {"step": self.step + refit.step, **{f"refit_{k}": v for k, v in rec.items()}}
+                    write_metrics(self.run_dir, self.writer, rec)
+                if refit.step % t.ckpt_every == 0:
+                    save_checkpoint(last, refit.state_dict() | {"from_step": from_step})
+        finally:
+            if bar is not None:
+                bar.close()
+            save_checkpoint(last, refit.state_dict() | {"from_step": from_step})
+        return refit.step >= refit.steps
+
+    def _refit_maps(self, from_step: int) -> dict:
+        """The frozen model's maps of ``head_refit_draws`` DZI draws of every training crop (no colour
+        augmentation), cached in checkpoints/refit_maps.pt (tagged with best.pt's step)."""
+        path = self.ckpt_dir / "refit_maps.pt"
+        if path.is_file():
+            maps = load_weights_only(path, "a head-refit map cache")
+            if int(maps.pop("from_step", -1)) == from_step:
+                return maps
+        t, m = self.cfg.train, self.cfg.model
+        ds = tdata.PoseDataset(
+            self.data_root, t.train_split, train=True, seed=t.seed, augment=False, obj_ids=self.obj_ids,
+            modality=m.modality, input_res=m.input_size, output_res=m.output_size, source=t.source,
+            n_model_points=REFIT_MODEL_POINTS,
+        )  # fmt: skip
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(ds) * t.head_refit_draws, desc="head refit: maps", unit="crop")
+        try:
+            maps = cache_maps(self.model, ds, m.modality, t.head_refit_batch, range(t.head_refit_draws),
+                              self.device, bar.update if bar is not None else None)  # fmt: skip
+        finally:
+            if bar is not None:
+                bar.close()
+        tagged = maps | {"from_step": torch.tensor(from_step)}
+        atomic_write_with(path, lambda tmp: torch.save(tagged, tmp), suffix=".tmp")
+        return maps
 
     def _log(self, rec: dict) -> None:
         if not rec:

@@ -5,6 +5,7 @@ decoder and Patch-PnP.
     priors (3 x normal + valid) --shared 3x3--> concat --1x1--> ResNet B ----------------+ (only polrgb+phyn)
                                                                                          |  concat per level
     decoder (skips) -> mask, NOCS, normals at R/4 -> [(nocs - 0.5) * extent, coords2d, normals] -> Patch-PnP
+                                                     (``pnp_masked``: object maps x mask, + mask)
                                                                       -> rot6d (allocentric), SITE (dx, dy, z)
 
 For ``rgb`` the encoder sees S0 only (no fusion stem); the second encoder exists only with priors.
@@ -167,7 +168,7 @@ class PPPNet(nn.Module):
             self.prior_encoder = None
         self.decoder = Decoder(chans, cfg.decoder_channels, cfg.norm)
         self.geometry = GeometryHead(cfg.decoder_channels, cfg.num_classes, cfg.use_normals, cfg.norm)
-        pnp_in = 3 + 2 + (3 if cfg.use_normals else 0)
+        pnp_in = 3 + 2 + (3 if cfg.use_normals else 0) + (1 if cfg.pnp_masked else 0)
         self.pnp = PatchPnP(pnp_in, cfg.output_size, cfg.pnp_channels, tuple(cfg.pnp_fc), cfg.num_classes)
         if cfg.pretrained_path:
             path = cfg.pretrained_path
@@ -199,7 +200,8 @@ class PPPNet(nn.Module):
             p = self.prior_stem(inputs["priors"], inputs["valid_in"])
             feats = [torch.cat(ab, 1) for ab in zip(feats, self.prior_encoder(p), strict=True)]
         out = self.geometry(self.decoder(feats), obj_index)
-        pnp_in = pnp_input(out["nocs"], extent_m, coords2d, out.get("normals"))
+        mask = out["mask"] if self.cfg.pnp_masked else None
+        pnp_in = pnp_input(out["nocs"], extent_m, coords2d, out.get("normals"), mask)
         pnp_in = scale_grad(pnp_in, self.cfg.pnp_input_grad)
         out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index)
         return out
