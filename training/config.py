@@ -496,7 +496,8 @@ def _cpu_small() -> PretrainConfig:
         # ResNet-34s over 200 epochs); at 1e-3, 16 fixed crops overfit in 200 steps
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=50),
         # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core; then the
-        # Patch-PnP refit on the frozen maps (3000 x 32 crops: test ad_gt_t 18.7 -> 41.3 % measured)
+        # Patch-PnP refit on the frozen maps of 4 DZI draws per crop, 6000 x 32 (~13 min on 2 cores;
+        # test ADD(-S) 4.7 -> 13.2 %, ad_gt_t 19.8 -> 47.0 %; 1 draw and 3000 steps: 11.3 / 40.8 %)
         train=TrainConfig(
             batch_size=8,
             epochs=20,
@@ -504,9 +505,10 @@ def _cpu_small() -> PretrainConfig:
             workers=1,
             log_every=10,
             ckpt_every=200,
-            head_refit_steps=3000,
+            head_refit_steps=6000,
             head_refit_batch=32,
-        ),  # fmt: skip
+            head_refit_draws=4,
+        ),
     )
 
 
