@@ -37,6 +37,7 @@ ARCH_KEYS = (
     "pnp_channels",
     "pnp_fc",
     "pnp_masked",
+    "pnp_box",
 )
 
 
@@ -178,7 +179,7 @@ def _weights_only_reason(e: pickle.UnpicklingError) -> str:
 
 
 # architecture keys added after checkpoints were first written: a file without one has this value
-_ARCH_DEFAULTS = {"pnp_masked": False}
+_ARCH_DEFAULTS = {"pnp_masked": False, "pnp_box": False}
 
 
 def check_compatible(path: str | Path, ckpt_config: dict, config: dict) -> None:

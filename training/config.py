@@ -154,6 +154,12 @@ class ModelConfig(_Section):
         "as a channel (their background is never supervised); a head refit (train.head_refit_steps) "
         "always sets it.",
     )
+    pnp_box: bool = Field(
+        False,
+        description="Patch-PnP's fully connected layers also read the input box in ROI units (x0, y0, "
+        "x1, y1, ln w, ln h; roi_box_features): depth needs the object's extent to ~2 %, which a 16 x "
+        "16 map gives to ~6 %; the head refit sets it with train.head_refit_box.",
+    )
     pnp_input_grad: float = Field(
         1.0,
         ge=0.0,
@@ -292,6 +298,9 @@ class TrainConfig(_Section):
         "it when the val split scores it higher (always without a val split).",
     )
     head_refit_batch: int = Field(32, ge=1, description="crops per head-refit step.")
+    head_refit_box: bool = Field(
+        True, description="the refitted head reads the input box as well (model.pnp_box)."
+    )
     head_refit_lr: float = Field(1e-3, gt=0, description="Adam lr of the head refit (cosine to 0).")
     head_refit_draws: int = Field(
         1, ge=1, description="DZI draws of each training crop cached for the head refit."

@@ -23,10 +23,11 @@ from .config import LossConfig, ModelConfig
 from .data import collate
 from .losses import supervised_losses, total_loss
 from .modalities import assemble_inputs
-from .models.heads import PatchPnP
+from .models.heads import BOX_FEATURES, PatchPnP, roi_box_features
 from .models.teacher import pnp_input
 
-__all__ = ["CACHE_FIELDS", "REFIT_MODEL_POINTS", "cache_maps", "head_inputs", "new_head", "HeadRefit"]
+__all__ = ["CACHE_FIELDS", "REFIT_MODEL_POINTS", "cache_maps", "head_inputs", "box_inputs", "new_head"]
+__all__ += ["HeadRefit"]
 
 # model points per crop for L_R in the refit: the point-matching loss over every symmetry (36 about a
 # continuous axis) is most of a refit step's cost, 3 steps/s with the schedule's 3000 points on 2
@@ -37,7 +38,7 @@ REFIT_MODEL_POINTS = 500
 CACHE_FIELDS = (
     "coords2d", "obj_index", "obj_id", "extent_m", "model_points_m", "sym_R", "sym_count", "K",
     "roi_center_px", "roi_size_px", "diameter_m", "R_cam_obj", "t_cam_obj_m", "rot6d_allo", "site",
-    "nocs", "normals", "mask_visib", "image_wh",
+    "nocs", "normals", "mask_visib", "image_wh", "box_xywh",
 )  # fmt: skip
 
 
@@ -91,18 +92,30 @@ def head_inputs(maps: dict, kind: str, use_normals: bool = True) -> torch.Tensor
     return pnp_input(maps["p_nocs"], maps["extent_m"], maps["coords2d"], normals, mask)
 
 
-def new_head(m: ModelConfig, in_channels: int, site_mean: torch.Tensor, seed: int) -> PatchPnP:
+def box_inputs(maps: dict) -> torch.Tensor:
+    """``roi_box_features`` of the cached crops. Shape: -> (N, BOX_FEATURES)."""
+    out = roi_box_features(maps["box_xywh"], maps["roi_center_px"], maps["roi_size_px"])
+    assert out.shape[1] == BOX_FEATURES
+    return out
+
+
+def new_head(
+    m: ModelConfig, in_channels: int, site_mean: torch.Tensor, seed: int, box_features: int = 0
+) -> PatchPnP:
     """A freshly initialised Patch-PnP of the model's sizes with its SITE offsets (seeded, the global RNG
     untouched)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        pnp = PatchPnP(in_channels, m.output_size, m.pnp_channels, tuple(m.pnp_fc), m.num_classes)
+        pnp = PatchPnP(
+            in_channels, m.output_size, m.pnp_channels, tuple(m.pnp_fc), m.num_classes, box_features
+        )
     pnp.set_site_mean(site_mean.detach().clone())
     return pnp
 
 
 class HeadRefit:
-    """Train ``head`` on ``x`` (the cached head inputs) against the cached pose targets.
+    """Train ``head`` on ``x`` (the cached head inputs) [and ``box``, its box features] against the
+    cached pose targets.
 
     Adam at ``lr`` with a cosine schedule over ``steps``; each step draws ``batch`` crops with
     replacement from a seeded generator, so ``state_dict`` / ``load_state_dict`` resume exactly.
@@ -110,9 +123,9 @@ class HeadRefit:
 
     def __init__(
         self, head: PatchPnP, x: torch.Tensor, maps: dict, loss_cfg: LossConfig, steps: int, batch: int,
-        lr: float, seed: int,
+        lr: float, seed: int, box: torch.Tensor | None = None,
     ):  # fmt: skip
-        self.head, self.x, self.maps, self.loss_cfg = head, x, maps, loss_cfg
+        self.head, self.x, self.box, self.maps, self.loss_cfg = head, x, box, maps, loss_cfg
         self.steps, self.batch, self.step = int(steps), int(batch), 0
         self.opt = torch.optim.Adam(head.parameters(), lr=lr)
         self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, max(1, self.steps))
@@ -123,7 +136,7 @@ class HeadRefit:
         self.head.train()
         idx = torch.randint(0, self.x.shape[0], (self.batch,), generator=self.gen)
         b = {k: v[idx] for k, v in self.maps.items()}
-        rot6d, site = self.head(self.x[idx], b["obj_index"])
+        rot6d, site = self.head(self.x[idx], b["obj_index"], None if self.box is None else self.box[idx])
         terms = supervised_losses({"rot6d": rot6d, "site": site}, b, use_normals=False)
         loss, means = total_loss(terms, self.loss_cfg)
         self.opt.zero_grad(set_to_none=True)

@@ -51,7 +51,15 @@ from .checkpoint import (
     set_rng_state,
 )
 from .config import OptimConfig, PretrainConfig, to_dict
-from .head_refit import REFIT_MODEL_POINTS, HeadRefit, cache_maps, head_inputs, new_head
+from .head_refit import (
+    CACHE_FIELDS,
+    REFIT_MODEL_POINTS,
+    HeadRefit,
+    box_inputs,
+    cache_maps,
+    head_inputs,
+    new_head,
+)
 from .losses import check_finite, supervised_losses, total_loss
 from .modalities import assemble_inputs
 from .models import build_model
@@ -426,9 +434,11 @@ class Trainer:
             self.model.load_state_dict(best["model"])
             maps = self._refit_maps(from_step)
             x = head_inputs(maps, "pred_masked", m.use_normals)
-            head = new_head(m, x.shape[1], self.model.pnp.site_mean.cpu(), t.seed)
+            box = box_inputs(maps) if t.head_refit_box else None
+            nbox = 0 if box is None else box.shape[1]
+            head = new_head(m, x.shape[1], self.model.pnp.site_mean.cpu(), t.seed, nbox)
             refit = HeadRefit(head, x, maps, self.cfg.loss, t.head_refit_steps, t.head_refit_batch,
-                              t.head_refit_lr, t.seed)  # fmt: skip
+                              t.head_refit_lr, t.seed, box)  # fmt: skip
             if last.is_file():
                 saved = load_weights_only(last, "a head-refit state")
                 if saved.get("from_step") == from_step:
@@ -436,8 +446,9 @@ class Trainer:
             if not self._train_refit(refit, last, from_step):
                 return None
             self.model.pnp = head.to(self.device)
-            m.pnp_masked = True  # the saved config describes the refitted head
-            self.model.cfg = self.model.cfg.model_copy(update={"pnp_masked": True})
+            # the saved config describes the refitted head
+            m.pnp_masked, m.pnp_box = True, t.head_refit_box
+            self.model.cfg = self.model.cfg.model_copy(update={"pnp_masked": True, "pnp_box": m.pnp_box})
             val = self.validate()
             if val is not None:
                 self._log_val({f"refit_{k}": v for k, v in val.items()})
@@ -484,7 +495,7 @@ class Trainer:
         path = self.ckpt_dir / "refit_maps.pt"
         if path.is_file():
             maps = load_weights_only(path, "a head-refit map cache")
-            if int(maps.pop("from_step", -1)) == from_step:
+            if int(maps.pop("from_step", -1)) == from_step and set(CACHE_FIELDS) <= set(maps):
                 return maps
         t, m = self.cfg.train, self.cfg.model
         ds = tdata.PoseDataset(

@@ -6,9 +6,11 @@ import torch
 
 from training.checkpoint import CheckpointError, check_compatible, load_checkpoint
 from training.config import ConfigError, from_dict, resolve, to_dict
-from training.head_refit import head_inputs, new_head
+from training.head_refit import box_inputs, head_inputs, new_head
 from training.losses import supervised_losses, total_loss
 from training.modalities import assemble_inputs
+from training.models.heads import BOX_FEATURES, roi_box_features
+from training.models.teacher import pnp_input
 from training.predict import load_model
 from training.trainer import Trainer
 
@@ -56,14 +58,16 @@ def test_refit_lowers_the_pose_loss_on_its_cached_maps(full_run):
     x = head_inputs(maps, "pred_masked", cfg.model.use_normals)
     assert x.shape[1] == 3 + 2 + 3 + 1  # xyz, coords2d, normals, mask
 
+    box = box_inputs(maps)
+
     def loss_of(head):
         with torch.no_grad():
-            rot6d, site = head.eval()(x, maps["obj_index"])
+            rot6d, site = head.eval()(x, maps["obj_index"], box)
         terms = supervised_losses({"rot6d": rot6d, "site": site}, maps, use_normals=False)
         return float(total_loss(terms, cfg.loss)[0])
 
-    fresh = new_head(cfg.model, x.shape[1], refit["model"]["pnp.site_mean"], cfg.train.seed)
-    trained = new_head(cfg.model, x.shape[1], refit["model"]["pnp.site_mean"], cfg.train.seed)
+    fresh = new_head(cfg.model, x.shape[1], refit["model"]["pnp.site_mean"], cfg.train.seed, BOX_FEATURES)
+    trained = new_head(cfg.model, x.shape[1], refit["model"]["pnp.site_mean"], cfg.train.seed, BOX_FEATURES)
     trained.load_state_dict({k[4:]: v for k, v in refit["model"].items() if k.startswith("pnp.")})
     before, after = loss_of(fresh), loss_of(trained)
     assert after < 0.85 * before, (before, after)  # 40 steps x 4 crops: 0.86 -> 0.68 measured
@@ -76,7 +80,7 @@ def test_refitted_checkpoint_is_masked_and_predicts(full_run, data):
     assert 1 <= refit["refit_from_step"] <= MAIN_STEPS  # the step of the best.pt it refitted
     assert load_checkpoint(ck / "last.pt")["config"]["model"]["pnp_masked"] is False  # the schedule's state
     model, cfg, _ = load_model(ck / "refit.pt", torch.device("cpu"))
-    assert model.pnp.convs[0].in_channels == 9
+    assert model.pnp.convs[0].in_channels == 9  # xyz, coords2d, normals, mask
     from training.data import PoseDataset, collate
 
     m = cfg.model
@@ -85,11 +89,27 @@ def test_refitted_checkpoint_is_masked_and_predicts(full_run, data):
     with torch.no_grad():
         out = model(b, b["coords2d"], b["obj_index"], b["extent_m"])
     assert out["rot6d"].shape == (2, 6) and torch.isfinite(out["site"]).all()
-    # the head reads the mask: a different predicted mask changes the pose
+    assert cfg.model.pnp_box and model.pnp.box_features == BOX_FEATURES
+    # the head reads the mask and the box: changing either changes the pose
     with torch.no_grad():
-        x = torch.cat([out["nocs"], b["coords2d"], out["normals"], out["mask"]], 1)
-        zero = torch.cat([x[:, :-1] * 0, x[:, -1:] * 0], 1)
-        assert not torch.allclose(model.pnp(x, b["obj_index"])[0], model.pnp(zero, b["obj_index"])[0])
+        x = pnp_input(out["nocs"], b["extent_m"], b["coords2d"], out["normals"], out["mask"])
+        box = roi_box_features(b["box_xywh"], b["roi_center_px"], b["roi_size_px"])
+        rot6d, site = model.pnp(x, b["obj_index"], box)
+        torch.testing.assert_close(rot6d, out["rot6d"])  # what forward fed it
+        assert not torch.allclose(model.pnp(x * 0, b["obj_index"], box)[0], rot6d)
+        assert not torch.allclose(model.pnp(x, b["obj_index"], box * 1.1)[1], site)
+    with pytest.raises(ValueError, match="6 box features"):
+        model.pnp(x, b["obj_index"])
+
+
+def test_roi_box_features_closed_form():
+    centre, side = torch.tensor([[100.0, 50.0]]), torch.tensor([40.0])
+    whole = torch.tensor([[80.0, 30.0, 40.0, 40.0]])  # the ROI itself
+    torch.testing.assert_close(roi_box_features(whole, centre, side), torch.tensor([[0.0, 0, 1, 1, 0, 0]]))
+    half = torch.tensor([[90.0, 40.0, 20.0, 10.0]])  # centred, half as wide, a quarter as high
+    ln = torch.log(torch.tensor([0.5, 0.25]))
+    want = torch.tensor([[0.25, 0.25, 0.75, 0.5, ln[0], ln[1]]])
+    torch.testing.assert_close(roi_box_features(half, centre, side), want)
 
 
 def test_best_is_the_refit_only_when_val_scores_it_higher(full_run):

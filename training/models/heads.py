@@ -138,10 +138,15 @@ class PatchPnP(PoseFC):
     ADD(-S) with the GT translation / ADD(-S) / median translation error): shared FCs 46 % / 20 % /
     18.8 mm, separate FCs 47 % / 22 % / 16.1 mm, two separate heads 33 % / 20 % / 13.0 mm (the
     rotation then gets no help from the translation terms).
-    Shape: x (B, C_in, O, O), obj_index (B,) -> rot6d (B, 6), site (B, 3).
+    With ``box_features`` the flattened conv features are concatenated with ``box`` (B, box_features),
+    e.g. ``roi_box_features``, before the FC layers.
+    Shape: x (B, C_in, O, O), obj_index (B,) [, box (B, box_features)] -> rot6d (B, 6), site (B, 3).
     """
 
-    def __init__(self, in_channels: int, out_size: int, channels: int, fc: tuple[int, int], num_classes: int):
+    def __init__(
+        self, in_channels: int, out_size: int, channels: int, fc: tuple[int, int], num_classes: int,
+        box_features: int = 0,
+    ):  # fmt: skip
         # the convs are built (and so drawn from the RNG) before the FC layers, as they always were:
         # the same seed gives the same initial weights
         layers, c = [], in_channels
@@ -155,13 +160,41 @@ class PatchPnP(PoseFC):
         side = out_size
         for _ in range(3):
             side = (side + 1) // 2
-        super().__init__(channels * side * side, fc, num_classes)
+        super().__init__(channels * side * side + box_features, fc, num_classes)
         self.convs = nn.Sequential(*layers)
+        self.box_features = box_features
 
     @property
     def trunk(self) -> nn.Module:
         """The last module whose output rotation and SITE share (for gradient-norm measurements)."""
         return self.convs
 
-    def forward(self, x: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.regress(self.convs(x), obj_index)
+    def forward(
+        self, x: torch.Tensor, obj_index: torch.Tensor, box: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.convs(x).flatten(1)
+        if self.box_features:
+            if box is None or box.shape[-1] != self.box_features:
+                got = None if box is None else tuple(box.shape)
+                raise ValueError(f"PatchPnP reads {self.box_features} box features per crop, got {got}")
+            h = torch.cat([h, box.to(h.dtype)], 1)
+        return self.regress(h, obj_index)
+
+
+BOX_FEATURES = 6
+
+
+def roi_box_features(
+    box_xywh: torch.Tensor, roi_center_px: torch.Tensor, roi_size_px: torch.Tensor
+) -> torch.Tensor:
+    """The input box in ROI units, what ``PatchPnP(box_features=6)`` reads beside the maps: its corners
+    (x0, y0, x1, y1) relative to the ROI's top-left corner and ln(w), ln(h), all over the ROI side.
+
+    Why: SITE's depth is ln(t_z s / (f d)), the ROI side over the object's projected diameter; the
+    box edges give that extent to a fraction of a pixel, a 16 x 16 mask only to ~1/16.
+    Shape: box_xywh (B, 4) full-image px, roi_center_px (B, 2), roi_size_px (B,) -> (B, 6).
+    """
+    s = roi_size_px.reshape(-1, 1).to(box_xywh.dtype)
+    x0 = (box_xywh[:, :2] - (roi_center_px.to(box_xywh.dtype) - s / 2)) / s
+    wh = box_xywh[:, 2:].clamp(min=1.0) / s
+    return torch.cat([x0, x0 + wh, wh.log()], 1)

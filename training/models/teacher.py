@@ -21,7 +21,7 @@ from torch import nn
 
 from ..checkpoint import read_pretrained_state_dict
 from ..config import ModelConfig
-from .heads import Decoder, GeometryHead, PatchPnP, conv_block, norm2d
+from .heads import BOX_FEATURES, Decoder, GeometryHead, PatchPnP, conv_block, norm2d, roi_box_features
 
 _STAGE_CHANNELS = [64, 128, 256, 512]
 
@@ -142,7 +142,8 @@ class PPPNet(nn.Module):
 
     forward(inputs, coords2d, obj_index, extent_m) with inputs a dict holding, by modality,
     ``rgb`` (B, 3, R, R) | ``pol`` (B, 4, 3, R, R), ``aolp`` (B, 2, R, R), ``dolp`` (B, 1, R, R)
-    [+ ``priors`` (B, 9, R, R), ``valid_in`` (B, 1, R, R)].
+    [+ ``priors`` (B, 9, R, R), ``valid_in`` (B, 1, R, R)] [+ with ``pnp_box``: ``box_xywh`` (B, 4),
+    ``roi_center_px`` (B, 2), ``roi_size_px`` (B,), the batch's own fields].
     Shape: coords2d (B, 2, O, O), obj_index (B,), extent_m (B, 3) ->
     dict mask_logit / mask (B, 1, O, O), nocs (B, 3, O, O), [normals (B, 3, O, O)], rot6d (B, 6), site (B, 3).
     """
@@ -169,7 +170,9 @@ class PPPNet(nn.Module):
         self.decoder = Decoder(chans, cfg.decoder_channels, cfg.norm)
         self.geometry = GeometryHead(cfg.decoder_channels, cfg.num_classes, cfg.use_normals, cfg.norm)
         pnp_in = 3 + 2 + (3 if cfg.use_normals else 0) + (1 if cfg.pnp_masked else 0)
-        self.pnp = PatchPnP(pnp_in, cfg.output_size, cfg.pnp_channels, tuple(cfg.pnp_fc), cfg.num_classes)
+        nbox = BOX_FEATURES if cfg.pnp_box else 0
+        fc = tuple(cfg.pnp_fc)
+        self.pnp = PatchPnP(pnp_in, cfg.output_size, cfg.pnp_channels, fc, cfg.num_classes, nbox)
         if cfg.pretrained_path:
             path = cfg.pretrained_path
             if path == "auto":  # the installed extra's file, never a download
@@ -203,7 +206,10 @@ class PPPNet(nn.Module):
         mask = out["mask"] if self.cfg.pnp_masked else None
         pnp_in = pnp_input(out["nocs"], extent_m, coords2d, out.get("normals"), mask)
         pnp_in = scale_grad(pnp_in, self.cfg.pnp_input_grad)
-        out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index)
+        box = None
+        if self.cfg.pnp_box:
+            box = roi_box_features(inputs["box_xywh"], inputs["roi_center_px"], inputs["roi_size_px"])
+        out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index, box)
         return out
 
 
