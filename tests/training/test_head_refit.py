@@ -121,10 +121,22 @@ def test_best_is_the_refit_only_when_val_scores_it_higher(full_run):
 
 
 def test_without_val_best_is_the_refit(data, tmp_path):
+    """Also without a normals head (Table 1's NOCS-only rows): the refitted head reads xyz, coords2d
+    and the mask only, and its checkpoint loads and runs."""
     run = tmp_path / "noval"
-    Trainer(_cfg(**{"train.val_split": "none", "train.head_refit_steps": 3}), data, run, progress=False).fit()
+    ov = {"train.val_split": "none", "train.head_refit_steps": 3, "model.use_normals": False}
+    Trainer(_cfg(**ov), data, run, progress=False).fit()
     best = load_checkpoint(run / "checkpoints" / "best.pt")
     assert best["config"]["model"]["pnp_masked"] is True and best["refit_score"] is None
+    model, cfg, _ = load_model(run / "checkpoints" / "best.pt", torch.device("cpu"))
+    assert model.pnp.convs[0].in_channels == 3 + 2 + 1
+    from training.data import PoseDataset, collate
+
+    m = cfg.model
+    ds = PoseDataset(data, "val", modality=m.modality, input_res=m.input_size, output_res=m.output_size)
+    b = assemble_inputs(collate([ds[0]]), m.modality)
+    with torch.no_grad():
+        assert torch.isfinite(model(b, b["coords2d"], b["obj_index"], b["extent_m"])["rot6d"]).all()
 
 
 def test_interrupted_refit_resumes_to_the_same_head(data, full_run, tmp_path):
