@@ -408,7 +408,8 @@ class Trainer:
     def _refit_head(self) -> dict | None:
         """``train.head_refit_steps``: a fresh masked Patch-PnP trained on best.pt's frozen maps
         (``training.head_refit``). Writes checkpoints/refit.pt (the refitted model, with its val score)
-        and makes it best.pt when it scores higher (always without a val split). Resumable: the
+        and makes it best.pt when it scores higher (always without a val split; the schedule's choice
+        is kept as schedule_best.pt, which a rerun with other refit settings refits). Resumable: the
         maps are cached in checkpoints/refit_maps.pt and the head's state in refit_last.pt; a
         ``stop_after`` counts its steps after the schedule's. Returns {"score", "best"} (its val score,
         whether best.pt is the refit), None on a non-main rank or when stopped before its end."""
@@ -421,16 +422,18 @@ class Trainer:
     def _refit_head_main(self) -> dict | None:
         t, m = self.cfg.train, self.cfg.model
         done, last = self.ckpt_dir / "refit.pt", self.ckpt_dir / "refit_last.pt"
+        kept = self.ckpt_dir / "schedule_best.pt"  # the schedule's best.pt, kept when a refit replaces it
         best = load_checkpoint(self.ckpt_dir / "best.pt")
-        if best.get("refit_from_step") is not None:  # best.pt is already a refit: refit what it refitted
-            from_step = int(best["refit_from_step"])
+        if best.get("refit_from_step") is None:  # the schedule's own choice (a new one if it was extended)
+            save_checkpoint(kept, {k: v for k, v in best.items() if k != "format"})
         else:
-            from_step = int(best["step"])
-        if done.is_file() and load_checkpoint(done).get("refit_from_step") != from_step:
-            done.unlink()  # refitted on another best.pt (the schedule was extended): start again
+            best = load_checkpoint(kept)
+        from_step = int(best["step"])
+        settings = [from_step, t.head_refit_steps, t.head_refit_batch, t.head_refit_lr,
+                    t.head_refit_draws, t.head_refit_box]  # fmt: skip
+        if done.is_file() and load_checkpoint(done).get("refit_settings") != settings:
+            done.unlink()  # refitted on another best.pt (a longer schedule) or with other settings: again
         if not done.is_file():
-            if best.get("refit_from_step") is not None:
-                raise CheckpointError("best.pt is a head refit but refit.pt is gone; retrain", str(done))
             self.model.load_state_dict(best["model"])
             maps = self._refit_maps(from_step)
             x = head_inputs(maps, "pred_masked", m.use_normals)
@@ -441,9 +444,9 @@ class Trainer:
                               t.head_refit_lr, t.seed, box)  # fmt: skip
             if last.is_file():
                 saved = load_weights_only(last, "a head-refit state")
-                if saved.get("from_step") == from_step:
+                if saved.get("settings") == settings:
                     refit.load_state_dict(saved)
-            if not self._train_refit(refit, last, from_step):
+            if not self._train_refit(refit, last, settings):
                 return None
             self.model.pnp = head.to(self.device)
             # the saved config describes the refitted head
@@ -454,7 +457,7 @@ class Trainer:
                 self._log_val({f"refit_{k}": v for k, v in val.items()})
             state = self.state_dict() | {"optimizer": refit.opt.state_dict()}
             state["refit_score"] = None if val is None else [val["add_s_recall"], -val["add_s_mean_m"]]
-            state["refit_from_step"] = from_step
+            state["refit_from_step"], state["refit_settings"] = from_step, settings
             save_checkpoint(done, state)
         refitted = load_checkpoint(done)
         score = refitted.get("refit_score")
@@ -463,7 +466,7 @@ class Trainer:
             save_checkpoint(self.ckpt_dir / "best.pt", {k: v for k, v in refitted.items() if k != "format"})
         return {"score": score, "best": taken}
 
-    def _train_refit(self, refit: HeadRefit, last: Path, from_step: int) -> bool:
+    def _train_refit(self, refit: HeadRefit, last: Path, settings: list) -> bool:
         """Run ``refit`` to its end (or ``stop_after``), saving its state to ``last``; True when done."""
         t = self.cfg.train
         bar = None
@@ -482,22 +485,23 @@ class Trainer:
                     rec = {"step": self.step + refit.step, **{f"refit_{k}": v for k, v in rec.items()}}
                     write_metrics(self.run_dir, self.writer, rec)
                 if refit.step % t.ckpt_every == 0:
-                    save_checkpoint(last, refit.state_dict() | {"from_step": from_step})
+                    save_checkpoint(last, refit.state_dict() | {"settings": settings})
         finally:
             if bar is not None:
                 bar.close()
-            save_checkpoint(last, refit.state_dict() | {"from_step": from_step})
+            save_checkpoint(last, refit.state_dict() | {"settings": settings})
         return refit.step >= refit.steps
 
     def _refit_maps(self, from_step: int) -> dict:
         """The frozen model's maps of ``head_refit_draws`` DZI draws of every training crop (no colour
         augmentation), cached in checkpoints/refit_maps.pt (tagged with best.pt's step)."""
+        t, m = self.cfg.train, self.cfg.model
         path = self.ckpt_dir / "refit_maps.pt"
         if path.is_file():
             maps = load_weights_only(path, "a head-refit map cache")
-            if int(maps.pop("from_step", -1)) == from_step and set(CACHE_FIELDS) <= set(maps):
+            tag = (int(maps.pop("from_step", -1)), int(maps.pop("draws", -1)))
+            if tag == (from_step, t.head_refit_draws) and set(CACHE_FIELDS) <= set(maps):
                 return maps
-        t, m = self.cfg.train, self.cfg.model
         ds = tdata.PoseDataset(
             self.data_root, t.train_split, train=True, seed=t.seed, augment=False, obj_ids=self.obj_ids,
             modality=m.modality, input_res=m.input_size, output_res=m.output_size, source=t.source,
@@ -514,7 +518,7 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
-        tagged = maps | {"from_step": torch.tensor(from_step)}
+        tagged = maps | {"from_step": torch.tensor(from_step), "draws": torch.tensor(t.head_refit_draws)}
         atomic_write_with(path, lambda tmp: torch.save(tagged, tmp), suffix=".tmp")
         return maps
 

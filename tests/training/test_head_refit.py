@@ -50,7 +50,8 @@ def _head_params(state: dict) -> torch.Tensor:
 def test_refit_lowers_the_pose_loss_on_its_cached_maps(full_run):
     ck = full_run / "checkpoints"
     maps = torch.load(ck / "refit_maps.pt", weights_only=True)
-    maps.pop("from_step")
+    assert int(maps.pop("from_step")) == load_checkpoint(ck / "refit.pt")["refit_from_step"]
+    assert int(maps.pop("draws")) == 2
     n_train = len(maps["obj_id"]) // 2  # two DZI draws of each crop, of different ROIs
     assert not torch.equal(maps["coords2d"][:n_train], maps["coords2d"][n_train:])
     refit = load_checkpoint(ck / "refit.pt")
@@ -160,6 +161,12 @@ def test_interrupted_refit_resumes_to_the_same_head(data, full_run, tmp_path):
     Trainer(_cfg(), data, run, resume=True, progress=False).fit()
     after = load_checkpoint(ck / "best.pt")["model"]
     assert all(torch.equal(before[k], after[k]) for k in before)
+    # other refit settings refit the schedule's own best.pt (kept as schedule_best.pt), not the refit
+    schedule = load_checkpoint(ck / "schedule_best.pt")
+    assert schedule["config"]["model"]["pnp_masked"] is False
+    Trainer(_cfg(**{"train.head_refit_steps": 5}), data, run, resume=True, progress=False).fit()
+    again = load_checkpoint(ck / "refit.pt")
+    assert again["refit_settings"][1] == 5 and again["refit_from_step"] == schedule["step"]
 
 
 def test_refit_needs_a_teacher_and_old_checkpoints_stay_compatible():
