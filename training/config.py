@@ -505,8 +505,9 @@ def _cpu_small() -> PretrainConfig:
         # ResNet-34s over 200 epochs); at 1e-3, 16 fixed crops overfit in 200 steps
         optim=OptimConfig(lr=1e-3, schedule="cosine", warmup_steps=50),
         # 1500 steps x 8 crops: ~20-40 min at the 5-11 samples/s measured on 1 CPU core; then the
-        # Patch-PnP refit on the frozen maps of 4 DZI draws per crop, 6000 x 32 (~13 min on 2 cores;
-        # test ADD(-S) 4.7 -> 13.2 %, ad_gt_t 19.8 -> 47.0 %; 1 draw and 3000 steps: 11.3 / 40.8 %)
+        # Patch-PnP refit on the frozen maps of 4 DZI draws per crop, 6000 x 32, reading the box (~8 min
+        # on 2 cores; make teacher-cpu's test ADD(-S) 4.7 -> 17.7 %, ad_gt_t 19.8 -> 47.9 %; without
+        # the box 13.2 %, with 1 draw and 3000 steps 11.3 %)
         train=TrainConfig(
             batch_size=8,
             epochs=20,
