@@ -2,7 +2,7 @@
 # in every frame, many layouts with few views each so that the teacher sees object arrangements,
 # materials and lighting it has not memorised:
 #   train 200 scenes x 2 frames, val 20 x 2 (picks checkpoints/best.pt), test 45 x 3 = 575 frames
-#   at 320x256, 32 spp; the test split holds >= 100 instances with visib_fract >= 0.1 per object.
+#   at 320x256, 8 spp; the test split holds >= 100 instances with visib_fract >= 0.1 per object.
 # Scenes differ in layout, materials and lighting; within a scene only the camera (and the
 # environment's yaw) changes. Splits share no layout. Measured cost: see README ("Teacher protocol").
 dataset:
@@ -50,5 +50,6 @@ lighting:
     blobs: {count: [0, 2], intensity: [30, 120]}
 
 render:
-  spp: 32
+  # 8 spp: 1.5 s per frame on 2 cores against 7.7 s at 32, at the same teacher accuracy (README)
+  spp: 8
   max_depth: 6
