@@ -23,11 +23,10 @@ from .config import LossConfig, ModelConfig
 from .data import collate
 from .losses import supervised_losses, total_loss
 from .modalities import assemble_inputs
-from .models.heads import BOX_FEATURES, PatchPnP, roi_box_features
+from .models.heads import PatchPnP
 from .models.teacher import pnp_input
 
-__all__ = ["CACHE_FIELDS", "REFIT_MODEL_POINTS", "cache_maps", "head_inputs", "box_inputs", "new_head"]
-__all__ += ["HeadRefit"]
+__all__ = ["CACHE_FIELDS", "REFIT_MODEL_POINTS", "cache_maps", "head_inputs", "new_head", "HeadRefit"]
 
 # model points per crop for L_R in the refit: the point-matching loss over every symmetry (36 about a
 # continuous axis) is most of a refit step's cost, 3 steps/s with the schedule's 3000 points on 2
@@ -55,7 +54,7 @@ def cache_maps(
     """The model's outputs and the targets of every sample of ``dataset`` for each of ``epochs`` (its
     random draws: DZI on a training dataset), on the CPU.
 
-    Shape: -> {field: (N, ...)} with p_nocs, p_normals (N, 3, O, O) (zeros without a normals head),
+    Shape: -> {field: (N, ...)} with p_nocs, [p_normals] (N, 3, O, O) (the latter with a normals head),
     p_mask (N, 1, O, O), p_rot6d (N, 6), p_site (N, 3) beside ``CACHE_FIELDS``.
     """
     model.eval()
@@ -70,8 +69,8 @@ def cache_maps(
             rec = {k: raw[k] for k in CACHE_FIELDS}
             rec |= {"p_nocs": o["nocs"].float().cpu(), "p_mask": o["mask"].float().cpu()}
             rec |= {"p_rot6d": o["rot6d"].float().cpu(), "p_site": o["site"].float().cpu()}
-            normals = o.get("normals")
-            rec["p_normals"] = torch.zeros_like(rec["p_nocs"]) if normals is None else normals.float().cpu()
+            if "normals" in o:
+                rec["p_normals"] = o["normals"].float().cpu()
             parts.append(rec)
             if on_batch is not None:
                 on_batch(len(raw["obj_id"]))
@@ -90,13 +89,6 @@ def head_inputs(maps: dict, kind: str, use_normals: bool = True) -> torch.Tensor
     normals = maps["p_normals"] if use_normals else None
     mask = maps["p_mask"] if kind == "pred_masked" else None
     return pnp_input(maps["p_nocs"], maps["extent_m"], maps["coords2d"], normals, mask)
-
-
-def box_inputs(maps: dict) -> torch.Tensor:
-    """``roi_box_features`` of the cached crops. Shape: -> (N, BOX_FEATURES)."""
-    out = roi_box_features(maps["box_xywh"], maps["roi_center_px"], maps["roi_size_px"])
-    assert out.shape[1] == BOX_FEATURES
-    return out
 
 
 def new_head(

@@ -55,7 +55,6 @@ from .head_refit import (
     CACHE_FIELDS,
     REFIT_MODEL_POINTS,
     HeadRefit,
-    box_inputs,
     cache_maps,
     head_inputs,
     new_head,
@@ -63,6 +62,7 @@ from .head_refit import (
 from .losses import check_finite, supervised_losses, total_loss
 from .modalities import assemble_inputs
 from .models import build_model
+from .models.heads import batch_box_features
 from .predict import check_site_statistics, decode_pose, pose_errors
 from .runlog import plot_curves, write_metrics
 
@@ -425,19 +425,21 @@ class Trainer:
         kept = self.ckpt_dir / "schedule_best.pt"  # the schedule's best.pt, kept when a refit replaces it
         best = load_checkpoint(self.ckpt_dir / "best.pt")
         if best.get("refit_from_step") is None:  # the schedule's own choice (a new one if it was extended)
-            save_checkpoint(kept, {k: v for k, v in best.items() if k != "format"})
+            save_checkpoint(kept, best)
         else:
             best = load_checkpoint(kept)
         from_step = int(best["step"])
         settings = [from_step, t.head_refit_steps, t.head_refit_batch, t.head_refit_lr,
                     t.head_refit_draws, t.head_refit_box]  # fmt: skip
-        if done.is_file() and load_checkpoint(done).get("refit_settings") != settings:
+        refitted = load_checkpoint(done) if done.is_file() else None
+        if refitted is not None and refitted.get("refit_settings") != settings:
             done.unlink()  # refitted on another best.pt (a longer schedule) or with other settings: again
-        if not done.is_file():
+            refitted = None
+        if refitted is None:
             self.model.load_state_dict(best["model"])
             maps = self._refit_maps(from_step)
             x = head_inputs(maps, "pred_masked", m.use_normals)
-            box = box_inputs(maps) if t.head_refit_box else None
+            box = batch_box_features(maps) if t.head_refit_box else None
             nbox = 0 if box is None else box.shape[1]
             head = new_head(m, x.shape[1], self.model.pnp.site_mean.cpu(), t.seed, nbox)
             refit = HeadRefit(head, x, maps, self.cfg.loss, t.head_refit_steps, t.head_refit_batch,
@@ -459,36 +461,32 @@ class Trainer:
             state["refit_score"] = None if val is None else [val["add_s_recall"], -val["add_s_mean_m"]]
             state["refit_from_step"], state["refit_settings"] = from_step, settings
             save_checkpoint(done, state)
-        refitted = load_checkpoint(done)
+            refitted = state
         score = refitted.get("refit_score")
         taken = score is None or self.best is None or list(score) > list(self.best)
         if taken:
-            save_checkpoint(self.ckpt_dir / "best.pt", {k: v for k, v in refitted.items() if k != "format"})
+            save_checkpoint(self.ckpt_dir / "best.pt", refitted)
         return {"score": score, "best": taken}
 
     def _train_refit(self, refit: HeadRefit, last: Path, settings: list) -> bool:
         """Run ``refit`` to its end (or ``stop_after``), saving its state to ``last``; True when done."""
         t = self.cfg.train
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
+        from tqdm import tqdm
 
-            bar = tqdm(total=refit.steps, initial=refit.step, desc="head refit", unit="step",
-                       dynamic_ncols=True)  # fmt: skip
+        bar = tqdm(total=refit.steps, initial=refit.step, desc="head refit", unit="step",
+                   dynamic_ncols=True, disable=not self.progress)  # fmt: skip
         try:
             while refit.step < refit.steps and not self._stopped(refit.step):
                 rec = refit.train_step()
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{rec['loss']:.4f}")
+                bar.update(1)
+                bar.set_postfix(loss=f"{rec['loss']:.4f}")
                 if refit.step % t.log_every == 0 or refit.step == refit.steps:
                     rec = {"step": self.step + refit.step, **{f"refit_{k}": v for k, v in rec.items()}}
                     write_metrics(self.run_dir, self.writer, rec)
                 if refit.step % t.ckpt_every == 0:
                     save_checkpoint(last, refit.state_dict() | {"settings": settings})
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
             save_checkpoint(last, refit.state_dict() | {"settings": settings})
         return refit.step >= refit.steps
 
@@ -507,17 +505,12 @@ class Trainer:
             modality=m.modality, input_res=m.input_size, output_res=m.output_size, source=t.source,
             n_model_points=REFIT_MODEL_POINTS,
         )  # fmt: skip
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
+        from tqdm import tqdm
 
-            bar = tqdm(total=len(ds) * t.head_refit_draws, desc="head refit: maps", unit="crop")
-        try:
+        with tqdm(total=len(ds) * t.head_refit_draws, desc="head refit: maps", unit="crop",
+                  disable=not self.progress) as bar:  # fmt: skip
             maps = cache_maps(self.model, ds, m.modality, t.head_refit_batch, range(t.head_refit_draws),
-                              self.device, bar.update if bar is not None else None)  # fmt: skip
-        finally:
-            if bar is not None:
-                bar.close()
+                              self.device, bar.update)  # fmt: skip
         tagged = maps | {"from_step": torch.tensor(from_step), "draws": torch.tensor(t.head_refit_draws)}
         atomic_write_with(path, lambda tmp: torch.save(tagged, tmp), suffix=".tmp")
         return maps

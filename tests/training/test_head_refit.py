@@ -6,10 +6,10 @@ import torch
 
 from training.checkpoint import CheckpointError, check_compatible, load_checkpoint
 from training.config import ConfigError, from_dict, resolve, to_dict
-from training.head_refit import box_inputs, head_inputs, new_head
+from training.head_refit import head_inputs, new_head
 from training.losses import supervised_losses, total_loss
 from training.modalities import assemble_inputs
-from training.models.heads import BOX_FEATURES, roi_box_features
+from training.models.heads import BOX_FEATURES, batch_box_features, roi_box_features
 from training.models.teacher import pnp_input
 from training.predict import load_model
 from training.trainer import Trainer
@@ -59,7 +59,7 @@ def test_refit_lowers_the_pose_loss_on_its_cached_maps(full_run):
     x = head_inputs(maps, "pred_masked", cfg.model.use_normals)
     assert x.shape[1] == 3 + 2 + 3 + 1  # xyz, coords2d, normals, mask
 
-    box = box_inputs(maps)
+    box = batch_box_features(maps)
 
     def loss_of(head):
         with torch.no_grad():

@@ -198,3 +198,9 @@ def roi_box_features(
     x0 = (box_xywh[:, :2] - (roi_center_px.to(box_xywh.dtype) - s / 2)) / s
     wh = box_xywh[:, 2:].clamp(min=1.0) / s
     return torch.cat([x0, x0 + wh, wh.log()], 1)
+
+
+def batch_box_features(batch: dict) -> torch.Tensor:
+    """``roi_box_features`` of a batch's (or a map cache's) ``box_xywh``, ``roi_center_px`` and
+    ``roi_size_px``. Shape: -> (B, BOX_FEATURES)."""
+    return roi_box_features(batch["box_xywh"], batch["roi_center_px"], batch["roi_size_px"])

@@ -21,7 +21,7 @@ from torch import nn
 
 from ..checkpoint import read_pretrained_state_dict
 from ..config import ModelConfig
-from .heads import BOX_FEATURES, Decoder, GeometryHead, PatchPnP, conv_block, norm2d, roi_box_features
+from .heads import BOX_FEATURES, Decoder, GeometryHead, PatchPnP, batch_box_features, conv_block, norm2d
 
 _STAGE_CHANNELS = [64, 128, 256, 512]
 
@@ -208,7 +208,7 @@ class PPPNet(nn.Module):
         pnp_in = scale_grad(pnp_in, self.cfg.pnp_input_grad)
         box = None
         if self.cfg.pnp_box:
-            box = roi_box_features(inputs["box_xywh"], inputs["roi_center_px"], inputs["roi_size_px"])
+            box = batch_box_features(inputs)
         out["rot6d"], out["site"] = self.pnp(pnp_in, obj_index, box)
         return out
 
