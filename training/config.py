@@ -156,7 +156,8 @@ class ModelConfig(_Section):
     )
     pnp_box: bool = Field(
         False,
-        description="Patch-PnP's fully connected layers also read the input box in ROI units (x0, y0, "
+        description="the pose head's fully connected layers (Patch-PnP's; a student's) also read the "
+        "input box in ROI units (x0, y0, "
         "x1, y1, ln w, ln h; roi_box_features): depth needs the object's extent to ~2 %, which a 16 x "
         "16 map gives to ~6 %; the head refit sets it with train.head_refit_box.",
     )
@@ -306,6 +307,19 @@ class TrainConfig(_Section):
         1, ge=1, description="DZI draws of each training crop cached for the head refit."
     )
     augment: bool = Field(True, description="colour + DZI augmentation on the training split.")
+    cache_draws: int = Field(
+        0,
+        ge=0,
+        description="assemble this many epochs' draws (DZI boxes and augmentation of epochs 0..N-1) of "
+        "every training crop once, hold them in memory and train on them (epoch e reads draw e mod N; "
+        "~0.23 MB per crop and draw at a 64 px ROI); 0 = read and assemble every batch.",
+    )
+    model_points: int = Field(
+        3000,
+        ge=3,
+        description="model points per training crop of the point-matching rotation loss (its cost grows "
+        "with points x symmetries).",
+    )
     objects: Annotated[tuple[int, ...] | None, BeforeValidator(_tuple), AfterValidator(_obj_ids)] = Field(
         None,
         min_length=1,

@@ -107,3 +107,22 @@ def test_student_pretrain_predict_and_evaluate(data, tmp_path, capsys):
     assert cli_main(ev) == 0
     assert cli_main(ev + ["--roi"]) == 2
     assert str(roi_npz_path(out)) in capsys.readouterr().err
+
+
+def test_student_with_pnp_box_reads_the_input_box(data, tmp_path):
+    cfg = resolve("tiny", {**STUDENT, "model.modality": "polrgb", "model.pnp_box": True})
+    tr = Trainer(cfg, data, tmp_path / "run", progress=False)
+    batch = assemble_inputs(next(iter(tr._loader(0, 0))), "polrgb", "cpu")
+    tr.model.eval()
+    out = tr.model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
+    wider = {**batch, "box_xywh": batch["box_xywh"] * torch.tensor([1.0, 1.0, 1.3, 1.3])}
+    out_w = tr.model(wider, wider["coords2d"], wider["obj_index"], wider["extent_m"])
+    assert (out["site"] - out_w["site"]).abs().max() > 1e-4  # the box reaches the pose
+    plain = Trainer(
+        resolve("tiny", {**STUDENT, "model.modality": "polrgb"}), data, tmp_path / "p", progress=False
+    )
+    assert tr.model.head.rot_fc[1].in_features == plain.model.head.rot_fc[1].in_features + 6
+    out_p = plain.model.eval()(wider, wider["coords2d"], wider["obj_index"], wider["extent_m"])
+    torch.testing.assert_close(
+        out_p["site"], plain.model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])["site"]
+    )

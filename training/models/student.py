@@ -4,11 +4,12 @@ rot6d + SITE, ``training.pose``), so both decode with the same ``decode_pose``.
 
     inputs --2x2 average pool--> pol (4 x RGB) + AoLP/DoLP --PolStem--+
                                  priors (3 x normal + valid) --stem---+ concat (one encoder, not two)
-        -> [conv 3x3 s2, norm, ReLU] + [conv 3x3, norm, ReLU] per width -> flatten -> PoseFC
+        -> [conv 3x3 s2, norm, ReLU] + [conv 3x3, norm, ReLU] per width -> flatten [+ box] -> PoseFC
 
 The fusion stems run at half the ROI's resolution: at full resolution they alone cost about as much
 as the rest of the student (measured, ``benchmarks/student.py``). The flatten (not a global pooling)
-keeps where in the ROI the object is, which SITE's (dx, dy) need.
+keeps where in the ROI the object is, which SITE's (dx, dy) need; with ``model.pnp_box`` the input box
+(``roi_box_features``) joins the flattened features, as it does for the teacher's Patch-PnP.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..config import ModelConfig
-from .heads import PoseFC, conv_block
+from .heads import BOX_FEATURES, PoseFC, batch_box_features, conv_block
 from .teacher import PolStem, PriorStem
 
 _MAPS = ("rgb", "pol", "aolp", "dolp", "priors", "valid_in")
@@ -36,7 +37,8 @@ class PoseStudent(nn.Module):
     one training and prediction loop runs both) -> dict rot6d (B, 6), site (B, 3).
 
     Shape: inputs ``rgb`` (B, 3, R, R) | ``pol`` (B, 4, 3, R, R), ``aolp`` (B, 2, R, R), ``dolp``
-    (B, 1, R, R) [+ ``priors`` (B, 9, R, R), ``valid_in`` (B, 1, R, R)], obj_index (B,).
+    (B, 1, R, R) [+ ``priors`` (B, 9, R, R), ``valid_in`` (B, 1, R, R)] [+ with ``model.pnp_box``:
+    ``box_xywh`` (B, 4), ``roi_center_px`` (B, 2), ``roi_size_px`` (B,)], obj_index (B,).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -58,7 +60,8 @@ class PoseStudent(nn.Module):
             cin = width
         self.encoder = nn.Sequential(*layers)
         side = cfg.input_size // 2 ** (1 + len(cfg.student_channels))
-        self.head = PoseFC(cin * side * side, tuple(cfg.pnp_fc), cfg.num_classes)
+        nbox = BOX_FEATURES if cfg.pnp_box else 0
+        self.head = PoseFC(cin * side * side + nbox, tuple(cfg.pnp_fc), cfg.num_classes)
 
     def set_site_mean(self, mean: torch.Tensor) -> None:
         self.head.set_site_mean(mean)
@@ -79,5 +82,8 @@ class PoseStudent(nn.Module):
             # priors are 0 off-object (assemble_inputs), so a 2x2 cell that is partly off-object pools
             # to a shortened prior; its pooled validity (the covered fraction) goes with it
             x = torch.cat([x, self.prior_stem(half["priors"], half["valid_in"])], 1)
-        rot6d, site = self.head(self.encoder(x).flatten(1), obj_index)
+        h = self.encoder(x).flatten(1)
+        if self.cfg.pnp_box:  # the box gives the object's extent (SITE's depth) to a fraction of a pixel
+            h = torch.cat([h, batch_box_features(inputs).to(h.dtype)], 1)
+        rot6d, site = self.head(h, obj_index)
         return {"rot6d": rot6d, "site": site}
