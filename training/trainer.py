@@ -59,6 +59,7 @@ from .head_refit import (
     head_inputs,
     new_head,
 )
+from .input_cache import CachedDraws
 from .losses import check_finite, supervised_losses, total_loss
 from .modalities import assemble_inputs
 from .models import build_model
@@ -169,8 +170,10 @@ class Trainer:
             seed=t.seed,
             augment=bool(t.augment),
             obj_ids=t.objects,
+            n_model_points=t.model_points,
             **ds_kw,
         )
+        self.cached: CachedDraws | None = None  # train.cache_draws: built when fit() starts
         self.obj_ids = list(self.train_set.obj_ids)
         cfg.model.num_classes = len(self.obj_ids)  # validated on assignment
         self.cfg = cfg
@@ -281,14 +284,15 @@ class Trainer:
     # ------------------------------------------------------------------------------------- loop
 
     def _loader(self, epoch: int, start_batch: int):
+        cached = self.cached is not None
         return tdata.build_loader(
-            self.train_set,
+            self.cached if cached else self.train_set,
             batch_size=self.local_batch,
             shuffle=True,
             seed=self.cfg.train.seed,
             epoch=epoch,
             distributed=self.dist.world > 1,
-            num_workers=self.cfg.train.workers,
+            num_workers=0 if cached else self.cfg.train.workers,  # in memory: nothing to overlap
             start_batch=start_batch,
             drop_last=True,
             pin_memory=self.device.type == "cuda",
@@ -340,6 +344,8 @@ class Trainer:
             bar = tqdm(
                 total=self.total_steps, initial=self.step, desc="pretrain", unit="step", dynamic_ncols=True
             )
+        if t.cache_draws and self.cached is None and self.step < self.total_steps and not self._stopped():
+            self.cached = self._cache_inputs(t.cache_draws)
         last = {}
         window = _Window()
         try:
@@ -349,7 +355,10 @@ class Trainer:
                 t_wait = time.perf_counter()
                 for raw in loader:
                     t_got = time.perf_counter()
-                    batch = assemble_inputs(raw, self.cfg.model.modality, self.device)
+                    if self.cached is not None:
+                        batch = CachedDraws.to_batch(raw, self.device)
+                    else:
+                        batch = assemble_inputs(raw, self.cfg.model.modality, self.device)
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)
                     t_in = time.perf_counter()
@@ -399,6 +408,16 @@ class Trainer:
         if self.dist.main:
             plot_curves(self.run_dir)
         return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last, "refit": refit}
+
+    def _cache_inputs(self, draws: int) -> CachedDraws:
+        """``train.cache_draws``: the assembled inputs of ``draws`` epochs of the training split
+        (``training.input_cache``), with a progress bar on the main rank."""
+        from tqdm import tqdm
+
+        total = draws * len(self.train_set)
+        quiet = not (self.dist.main and self.progress)
+        with tqdm(total=total, desc="input cache", unit="crop", dynamic_ncols=True, disable=quiet) as bar:
+            return CachedDraws(self.train_set, self.cfg.model.modality, draws, on_batch=bar.update)
 
     def _stopped(self, extra_steps: int = 0) -> bool:
         return self.stop_after is not None and self.step + extra_steps >= self.stop_after

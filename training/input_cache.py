@@ -1,0 +1,80 @@
+"""Training inputs held in memory: ``draws`` epochs of a training ``PoseDataset``, assembled once.
+
+Why: on two CPU cores the data pipeline (reading, DZI cropping, the physical priors), not the
+network, bounds a small model's training. Uncached, ``student-cpu`` trained at ~18 crops/s (1500
+steps of 8 in 670 s) while its own forward and backward take ~4 ms per crop
+(``benchmarks/student.py``); its rotation loss stayed flat at ~0.68. Cached (4 draws, 500 model
+points) the same student trains at ~150 crops/s on one thread.
+
+Draw ``k`` is the dataset's epoch ``k``: its DZI boxes and colour augmentation, exactly what the
+uncached loader would give in that epoch. Epoch ``e`` of training reads draw ``e mod draws``, so
+the augmentation repeats after ``draws`` epochs. The maps (``pol``, ``rgb``, ``aolp``, ``dolp``,
+``priors``, ``valid_in``) are stored in float16 and returned as float32; ``stokes`` (what they were
+assembled from) is dropped. At a 64 px ROI with priors a crop and draw take ~0.23 MB.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch.utils.data import Dataset
+
+from .data import collate
+from .modalities import assemble_inputs
+
+__all__ = ["CachedDraws", "INPUT_MAPS"]
+
+# the assembled network inputs (``assemble_inputs``), stored in half precision
+INPUT_MAPS = ("pol", "rgb", "aolp", "dolp", "priors", "valid_in")
+
+
+class CachedDraws(Dataset):
+    """``draws`` epochs of ``dataset`` with their inputs assembled for ``modality``, in memory (CPU).
+
+    Behaves as the dataset does for ``build_loader``: ``set_epoch(e)`` selects draw ``e mod draws``
+    and item ``i`` is sample ``i`` of that draw, already assembled (collate, then ``to_batch``).
+
+    Shape: item -> the sample's fields without ``stokes``, plus pol (4, 3, R, R), rgb (3, R, R),
+    aolp (2, R, R), dolp (1, R, R) [, priors (9, R, R)], valid_in (1, R, R), float32.
+    """
+
+    def __init__(
+        self,
+        dataset,
+        modality: str,
+        draws: int,
+        batch: int = 32,
+        on_batch: Callable[[int], None] | None = None,
+    ):
+        if draws < 1:
+            raise ValueError(f"draws: expected >= 1, got {draws}")
+        self.draws, self.draw = int(draws), 0
+        parts: list[dict[str, torch.Tensor]] = []
+        for k in range(self.draws):
+            dataset.set_epoch(k)
+            chunks = []
+            for i in range(0, len(dataset), batch):
+                raw = collate([dataset[j] for j in range(i, min(i + batch, len(dataset)))])
+                b = assemble_inputs(raw, modality, "cpu")
+                b.pop("stokes")
+                chunks.append({k2: (v.half() if k2 in INPUT_MAPS else v) for k2, v in b.items()})
+                if on_batch is not None:
+                    on_batch(len(raw["obj_id"]))
+            parts.append({k2: torch.cat([c[k2] for c in chunks]) for k2 in chunks[0]})
+        self.fields = {k: torch.stack([p[k] for p in parts]) for k in parts[0]}  # (draws, N, ...)
+        self.n = len(dataset)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.draw = int(epoch) % self.draws
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[self.draw, i] for k, v in self.fields.items()}
+
+    @staticmethod
+    def to_batch(raw: dict, device: torch.device) -> dict:
+        """A collated batch of cached items -> the network's batch on ``device`` (maps as float32)."""
+        return {k: (v.to(device).float() if k in INPUT_MAPS else v.to(device)) for k, v in raw.items()}
