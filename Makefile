@@ -78,12 +78,16 @@ teacher-cpu: setup
 # CAPTURE_CONFIG: another target domain; STUDENT_FLAGS: extra flags of the lower and upper bounds'
 # pretrain (the upper bound starts from the lower one, so model flags must be the same; its length
 # stays FT_STEPS); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
-# an ablation row); TRANSLATION: as for teacher-cpu (the four predicts of the capture test split).
+# an ablation row); TRANSLATION: as for teacher-cpu (the four predicts of the capture test split);
+# ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
+# (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
 TEACHER        ?=
 FT_STEPS       ?= 600
 CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
 STUDENT_FLAGS  ?=
 FT_FLAGS       ?=
+ABLATIONS      ?= 0
+ABLATION_ROWS  ?= no_physics:finetune.w_physics=0 no_lambda:finetune.lambda_weighting=false no_mask:finetune.w_mask=0
 DETECT_PRESET  ?= $(if $(filter 1,$(PRETRAINED)),cpu,cpu-scratch)
 selfsup-cpu: setup
 	@set -e; out="$(or $(OUT),runs/selfsup-cpu)"; p6d="$(CURDIR)/$(VENV)/bin/polar6d"; py="$(CURDIR)/$(PY)"; mkdir -p "$$out"; \
@@ -108,7 +112,12 @@ selfsup-cpu: setup
 	stage upper "$$p6d" pretrain --preset student-cpu --data "$$out/capture" --source raw \
 	  --init "$$out/student_lower/checkpoints/best.pt" $(STUDENT_FLAGS) --max-steps $(FT_STEPS) --seed $(SEED) \
 	  --out "$$out/student_upper" $$(resume "$$out/student_upper"); \
-	for m in teacher lower selfsup upper; do \
+	abl=; if [ "$(ABLATIONS)" = 1 ]; then for a in $(ABLATION_ROWS); do name=$${a%%:*}; \
+	  stage "ablation $$name" "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
+	    --data "$$out/capture" --split train --detections "$$out/detections_train.json" --source raw \
+	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$name" $$(resume "$$out/student_$$name"); \
+	  abl="$$abl $$name"; done; fi; \
+	for m in teacher lower selfsup upper $$abl; do \
 	  case $$m in teacher) ck="$$tckpt";; *) ck="$$out/student_$$m/checkpoints/best.pt";; esac; \
 	  stage "predict $$m" "$$p6d" predict --checkpoint "$$ck" --data "$$out/capture" --split test --gt-boxes \
 	    --translation $(TRANSLATION) --source raw --out "$$out/results_$$m.csv" --no-progress; \
@@ -117,7 +126,8 @@ selfsup-cpu: setup
 	"$$py" -m eval.table3 --teacher "$$out/eval_teacher.json" --lower "$$out/eval_lower.json" \
 	  --selfsup "$$out/eval_selfsup.json" --upper "$$out/eval_upper.json" --out "$$out/table3.json" \
 	  --setting detections_train=polar6d-detect --setting test_boxes=gt --setting source=raw \
-	  --setting finetune_steps=$(FT_STEPS) --setting translation=$(TRANSLATION) --setting teacher="$$teacher"; \
+	  --setting finetune_steps=$(FT_STEPS) --setting translation=$(TRANSLATION) --setting teacher="$$teacher" \
+	  $$(for m in $$abl; do echo --ablation "$$m=$$out/eval_$$m.json"; done); \
 	echo "selfsup-cpu: all stages took $$(( $$(date +%s) - t_all )) s; Table 3 in $$out/table3.json"
 
 clean:

@@ -55,3 +55,26 @@ def test_main_writes_table3_json(tmp_path, capsys):
     (tmp_path / "upper.json").write_text("{not json")
     assert main(args + ["--out", str(tmp_path / "t4.json")]) == 2
     assert "upper.json" in capsys.readouterr().err and not (tmp_path / "t4.json").exists()
+
+
+def test_ablation_rows_are_scored_against_the_same_bounds(tmp_path, capsys):
+    no_physics = _summary({1: 26.0, 4: 11.0})
+    doc = table3(SUMS, {}, {"no_physics": no_physics})
+    row = doc["ablations"]["no_physics"]
+    assert row["cup"] == {"selfsup": 26.0, "gap_closed": pytest.approx(0.2)}  # (26 - 20) / (50 - 20)
+    assert row["fork"]["gap_closed"] is None  # its 3-point gap again
+    assert row["mean"]["selfsup"] == 18.5
+    assert row["mean"]["gap_closed"] == pytest.approx((18.5 - 15.0) / (31.5 - 15.0))
+    assert "ablations" not in table3(SUMS)  # the four-row document is unchanged without them
+    assert "no_physics (closed)" in table3_text(doc) and "26.0 (20 %)" in table3_text(doc)
+    with pytest.raises(ValueError, match="ablation no_physics summary has no object 4"):
+        table3(SUMS, {}, {"no_physics": _summary({1: 26.0})})
+    args = []
+    for k, v in {**SUMS, "no_physics": no_physics}.items():
+        (tmp_path / f"{k}.json").write_text(json.dumps(v))
+        args += [f"--{k}", str(tmp_path / f"{k}.json")] if k in SUMS else []
+    out = tmp_path / "t3.json"
+    assert main(args + ["--out", str(out), "--ablation", f"no_physics={tmp_path / 'no_physics.json'}"]) == 0
+    assert json.loads(out.read_text())["ablations"]["no_physics"]["cup"]["selfsup"] == 26.0
+    assert main(args + ["--out", str(tmp_path / "t5.json"), "--ablation", "lower=x.json"]) == 2
+    assert "new ROW" in capsys.readouterr().err and not (tmp_path / "t5.json").exists()
