@@ -552,6 +552,12 @@ def _student_cpu() -> PretrainConfig:
     # (its outputs and targets are the teacher's rot6d + SITE)
     changes = {"model.kind": "student", "model.use_normals": False, "model.pnp_input_grad": 1.0}
     changes["train.head_refit_steps"] = 0  # no Patch-PnP to refit
+    # the data pipeline bounds it, not the network: uncached, 1500 x 8 crops (~11 min on 2 cores) left
+    # L_R flat at ~0.68 and val ADD(-S) at 0.9 %; 4 cached draws, 500 model points and the box, 3000 x 32
+    # crops in ~17 min on 1 thread: val 5.6 % at step 2000. It overfits one draw (train ad_gt_t 73 %,
+    # test 24 % at 3000 x 32), so several draws with their augmentation.
+    changes |= {"model.pnp_box": True, "train.cache_draws": 4, "train.model_points": 500}
+    changes |= {"train.batch_size": 32, "train.max_steps": 3000, "train.val_every": 500}
     return _variant(_cpu_small(), "student-cpu", changes)
 
 

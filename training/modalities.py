@@ -104,11 +104,12 @@ def assemble_inputs(
 
 def random_inputs(modality: str, batch: int, input_res: int, output_res: int, seed: int = 0) -> dict:
     """Random network inputs of the shapes ``assemble_inputs`` gives (plus ``coords2d``, ``obj_index``,
-    ``extent_m``) for timing a network: a forward pass costs the same whatever the values.
+    ``extent_m`` and the input box a ``model.pnp_box`` head reads) for timing a network: a forward pass
+    costs the same whatever the values.
 
     Shape: pol (B, 4, 3, R, R), rgb (B, 3, R, R), aolp (B, 2, R, R), dolp (B, 1, R, R), priors
     (B, 9, R, R) (``polrgb+phyn`` only), valid_in (B, 1, R, R), coords2d (B, 2, O, O), obj_index (B,),
-    extent_m (B, 3).
+    extent_m (B, 3), box_xywh (B, 4), roi_center_px (B, 2), roi_size_px (B,).
     """
     if modality not in MODALITIES:
         raise ValueError(f"modality: '{modality}' unknown, expected one of {sorted(MODALITIES)}")
@@ -122,6 +123,9 @@ def random_inputs(modality: str, batch: int, input_res: int, output_res: int, se
         "coords2d": torch.rand(batch, 2, O, O, generator=g),
         "obj_index": torch.zeros(batch, dtype=torch.long),
         "extent_m": torch.full((batch, 3), 0.1),
+        "box_xywh": torch.tensor([[100.0, 80.0, 40.0, 30.0]]).expand(batch, 4),
+        "roi_center_px": torch.tensor([[120.0, 95.0]]).expand(batch, 2),
+        "roi_size_px": torch.full((batch,), 60.0),
     }
     if "priors" in input_channels(modality):
         x["priors"] = torch.rand(batch, 9, R, R, generator=g) * 2 - 1
