@@ -548,14 +548,15 @@ def _cpu_roi96() -> PretrainConfig:
 
 
 def _student_cpu() -> PretrainConfig:
-    # the lightweight student at cpu-small's ROI and budget: one fused encoder, no decoder, no Patch-PnP
+    # the lightweight student at cpu-small's ROI: one fused encoder, no decoder, no Patch-PnP
     # (its outputs and targets are the teacher's rot6d + SITE)
     changes = {"model.kind": "student", "model.use_normals": False, "model.pnp_input_grad": 1.0}
     changes["train.head_refit_steps"] = 0  # no Patch-PnP to refit
-    # the data pipeline bounds it, not the network: uncached, 1500 x 8 crops (~11 min on 2 cores) left
-    # L_R flat at ~0.68 and val ADD(-S) at 0.9 %; 4 cached draws, 500 model points and the box, 3000 x 32
-    # crops in ~17 min on 1 thread: val 5.6 % at step 2000. It overfits one draw (train ad_gt_t 73 %,
-    # test 24 % at 3000 x 32), so several draws with their augmentation.
+    # the data pipeline bounds it, not the network (per crop, 1 thread: reading and cropping ~33 ms, the
+    # forward 1.8 ms, L_R and backward 11.8 ms at 3000 model points, 3.2 ms at 500). Uncached, 1500 x 8
+    # crops (~11 min) left L_R flat at ~0.68 and val ADD(-S) at 0.9 %; with 4 cached draws, 500 model
+    # points and the box, 3000 x 32 crops (~17 min on 1 thread) reach val 9.4 %. One draw without
+    # augmentation overfits (train ad_gt_t 73 %, test 24 %), hence several augmented draws.
     changes |= {"model.pnp_box": True, "train.cache_draws": 4, "train.model_points": 500}
     changes |= {"train.batch_size": 32, "train.max_steps": 3000, "train.val_every": 500}
     return _variant(_cpu_small(), "student-cpu", changes)

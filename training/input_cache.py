@@ -1,16 +1,17 @@
 """Training inputs held in memory: ``draws`` epochs of a training ``PoseDataset``, assembled once.
 
-Why: on two CPU cores the data pipeline (reading, DZI cropping, the physical priors), not the
-network, bounds a small model's training. Uncached, ``student-cpu`` trained at ~18 crops/s (1500
-steps of 8 in 670 s) while its own forward and backward take ~4 ms per crop
-(``benchmarks/student.py``); its rotation loss stayed flat at ~0.68. Cached (4 draws, 500 model
-points) the same student trains at ~150 crops/s on one thread.
+Why: on two CPU cores the data pipeline, not the network, bounds a small model's training.
+Measured per crop for ``student-cpu`` (1 thread): reading the frame, the DZI crop and the
+augmentation 31–35 ms, assembling the inputs (priors included) 2.5 ms, the student's forward 1.8 ms,
+L_R and the backward 11.8 ms with 3000 model points (3.2 ms with 500). Uncached it trained at ~18
+crops/s and its rotation loss stayed flat at ~0.68; cached (4 draws, 500 model points) the same
+student trains at ~150 crops/s on one thread.
 
 Draw ``k`` is the dataset's epoch ``k``: its DZI boxes and colour augmentation, exactly what the
 uncached loader would give in that epoch. Epoch ``e`` of training reads draw ``e mod draws``, so
 the augmentation repeats after ``draws`` epochs. The maps (``pol``, ``rgb``, ``aolp``, ``dolp``,
 ``priors``, ``valid_in``) are stored in float16 and returned as float32; ``stokes`` (what they were
-assembled from) is dropped. At a 64 px ROI with priors a crop and draw take ~0.23 MB.
+assembled from) is dropped. At a 64 px ROI with priors a crop and draw take ~0.25 MB.
 """
 
 from __future__ import annotations
