@@ -112,11 +112,11 @@ selfsup-cpu: setup
 	stage upper "$$p6d" pretrain --preset student-cpu --data "$$out/capture" --source raw \
 	  --init "$$out/student_lower/checkpoints/best.pt" $(STUDENT_FLAGS) --max-steps $(FT_STEPS) --seed $(SEED) \
 	  --out "$$out/student_upper" $$(resume "$$out/student_upper"); \
-	abl=; if [ "$(ABLATIONS)" = 1 ]; then for a in $(ABLATION_ROWS); do name=$${a%%:*}; \
-	  stage "ablation $$name" "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
+	abl=; if [ "$(ABLATIONS)" = 1 ]; then for a in $(ABLATION_ROWS); do row=$${a%%:*}; \
+	  stage "ablation $$row" "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
 	    --data "$$out/capture" --split train --detections "$$out/detections_train.json" --source raw \
-	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$name" $$(resume "$$out/student_$$name"); \
-	  abl="$$abl $$name"; done; fi; \
+	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
+	  abl="$$abl $$row"; done; fi; \
 	for m in teacher lower selfsup upper $$abl; do \
 	  case $$m in teacher) ck="$$tckpt";; *) ck="$$out/student_$$m/checkpoints/best.pt";; esac; \
 	  stage "predict $$m" "$$p6d" predict --checkpoint "$$ck" --data "$$out/capture" --split test --gt-boxes \

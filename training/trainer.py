@@ -215,7 +215,7 @@ class Trainer:
         self.step, self.epoch, self.epoch_step, self.best = 0, 0, 0, None
         self.loss_window = LOSS_WINDOW
         self.recent_losses: list[float] = []  # the last loss_window training losses (best.pt without val)
-        self.validated = False
+        self.validated_step: int | None = None  # the step best.pt's criterion last ran at (saved)
         if self.resume_state is not None:
             self._load_state(self.resume_state)
         self.net = self.model
@@ -239,6 +239,7 @@ class Trainer:
             "total_steps": self.total_steps,
             "best": self.best,
             "recent_losses": list(self.recent_losses),
+            "validated_step": self.validated_step,
             "obj_ids": list(self.obj_ids),
             "rng": rng_state(),
         }
@@ -255,6 +256,7 @@ class Trainer:
         self.step, self.epoch, self.epoch_step = int(s["step"]), int(s["epoch"]), int(s["epoch_step"])
         self.best = s.get("best")
         self.recent_losses = [float(x) for x in s.get("recent_losses", [])]
+        self.validated_step = s.get("validated_step")
         set_rng_state(s["rng"])
 
     def _init_from(self, path: Path) -> None:
@@ -397,9 +399,9 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
+        if self.validated_step is None:  # a run shorter than an epoch still gets a best.pt; saved, so
+            self._validate_and_keep_best()  # rerunning a finished run does not pick its last step anew
         self.save("last.pt")
-        if not self.validated:  # a run shorter than an epoch still gets a best.pt
-            self._validate_and_keep_best()
         refit = None
         if t.head_refit_steps and self.step >= self.total_steps and not self._stopped():
             refit = self._refit_head()
@@ -574,7 +576,7 @@ class Trainer:
         }
 
     def _validate_and_keep_best(self) -> None:
-        self.validated = True
+        self.validated_step = self.step
         if not self.dist.main:
             if self.dist.world > 1:
                 dist.barrier()

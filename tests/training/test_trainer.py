@@ -258,3 +258,17 @@ def test_objects_subset_and_gradient_norms_are_logged(data, tmp_path, capsys):
     assert "7" in capsys.readouterr().err and not (tmp_path / "bad" / "checkpoints").exists()
     assert cli_main(common + ["--resume", "--objects", "2"]) == 2
     assert "objects" in capsys.readouterr().err
+
+
+def test_rerunning_a_finished_run_keeps_its_best_checkpoint(data, tmp_path):
+    # val every 2 steps of 5: steps 2 and 4 compete for best.pt, the final step 5 does not
+    cfg = _cfg(**{"train.max_steps": 5, "train.val_every": 2})
+    Trainer(cfg, data, tmp_path / "run", progress=False).fit()
+    ckpts = tmp_path / "run" / "checkpoints"
+    best = (ckpts / "best.pt").read_bytes()
+    assert load_checkpoint(ckpts / "last.pt")["validated_step"] == 4
+    assert load_checkpoint(ckpts / "best.pt")["step"] in (2, 4)
+    again = Trainer(_cfg(**{"train.max_steps": 5, "train.val_every": 2}), data, tmp_path / "run", resume=True)
+    again.progress = False
+    again.fit()
+    assert again.step == 5 and (ckpts / "best.pt").read_bytes() == best
