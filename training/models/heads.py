@@ -99,14 +99,18 @@ class PoseFC(nn.Module):
     trainer with ``set_site_mean`` and saved in the checkpoint) plus ``fc_site``'s, i.e. fc_site's bias
     starts at the mean (with Adam the same steps as initialising the bias there), so L_z starts at the
     target's spread instead of its magnitude.
-    Shape: h (B, ...) with ``in_features`` elements per sample, obj_index (B,) -> rot6d (B, 6), site (B, 3).
+    With ``box_features`` the features are concatenated with ``box`` (B, box_features), e.g.
+    ``roi_box_features``, before the FC layers.
+    Shape: h (B, ...) with ``in_features`` elements per sample, obj_index (B,) [, box (B, box_features)]
+    -> rot6d (B, 6), site (B, 3).
     """
 
-    def __init__(self, in_features: int, fc: tuple[int, int], num_classes: int):
+    def __init__(self, in_features: int, fc: tuple[int, int], num_classes: int, box_features: int = 0):
         super().__init__()
-        self.rot_fc = _fc_stack(in_features, fc)
-        self.site_fc = _fc_stack(in_features, fc)
+        self.rot_fc = _fc_stack(in_features + box_features, fc)
+        self.site_fc = _fc_stack(in_features + box_features, fc)
         self.num_classes = num_classes
+        self.box_features = box_features
         self.fc_rot = nn.Linear(fc[1], 6 * num_classes)
         self.fc_site = nn.Linear(fc[1], 3 * num_classes)
         self.register_buffer("site_mean", torch.zeros(num_classes, 3))
@@ -120,13 +124,24 @@ class PoseFC(nn.Module):
             )
         self.site_mean.copy_(mean)
 
-    def regress(self, h: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def regress(
+        self, h: torch.Tensor, obj_index: torch.Tensor, box: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        h = h.flatten(1)
+        if self.box_features:
+            if box is None or box.shape[-1] != self.box_features:
+                got = None if box is None else tuple(box.shape)
+                name = type(self).__name__
+                raise ValueError(f"{name} reads {self.box_features} box features per crop, got {got}")
+            h = torch.cat([h, box.to(h.dtype)], 1)
         rot6d = select_class(self.fc_rot(self.rot_fc(h)), obj_index, 6)
         site = select_class(self.fc_site(self.site_fc(h)), obj_index, 3)
         return rot6d, site + self.site_mean[obj_index.long()].to(site.dtype)
 
-    def forward(self, h: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.regress(h, obj_index)
+    def forward(
+        self, h: torch.Tensor, obj_index: torch.Tensor, box: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.regress(h, obj_index, box)
 
 
 class PatchPnP(PoseFC):
@@ -138,8 +153,7 @@ class PatchPnP(PoseFC):
     ADD(-S) with the GT translation / ADD(-S) / median translation error): shared FCs 46 % / 20 % /
     18.8 mm, separate FCs 47 % / 22 % / 16.1 mm, two separate heads 33 % / 20 % / 13.0 mm (the
     rotation then gets no help from the translation terms).
-    With ``box_features`` the flattened conv features are concatenated with ``box`` (B, box_features),
-    e.g. ``roi_box_features``, before the FC layers.
+    With ``box_features`` the flattened conv features are concatenated with ``box`` (``PoseFC``).
     Shape: x (B, C_in, O, O), obj_index (B,) [, box (B, box_features)] -> rot6d (B, 6), site (B, 3).
     """
 
@@ -160,9 +174,8 @@ class PatchPnP(PoseFC):
         side = out_size
         for _ in range(3):
             side = (side + 1) // 2
-        super().__init__(channels * side * side + box_features, fc, num_classes)
+        super().__init__(channels * side * side, fc, num_classes, box_features)
         self.convs = nn.Sequential(*layers)
-        self.box_features = box_features
 
     @property
     def trunk(self) -> nn.Module:
@@ -172,13 +185,7 @@ class PatchPnP(PoseFC):
     def forward(
         self, x: torch.Tensor, obj_index: torch.Tensor, box: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.convs(x).flatten(1)
-        if self.box_features:
-            if box is None or box.shape[-1] != self.box_features:
-                got = None if box is None else tuple(box.shape)
-                raise ValueError(f"PatchPnP reads {self.box_features} box features per crop, got {got}")
-            h = torch.cat([h, box.to(h.dtype)], 1)
-        return self.regress(h, obj_index)
+        return self.regress(self.convs(x), obj_index, box)
 
 
 BOX_FEATURES = 6

@@ -61,7 +61,7 @@ class PoseStudent(nn.Module):
         self.encoder = nn.Sequential(*layers)
         side = cfg.input_size // 2 ** (1 + len(cfg.student_channels))
         nbox = BOX_FEATURES if cfg.pnp_box else 0
-        self.head = PoseFC(cin * side * side + nbox, tuple(cfg.pnp_fc), cfg.num_classes)
+        self.head = PoseFC(cin * side * side, tuple(cfg.pnp_fc), cfg.num_classes, nbox)
 
     def set_site_mean(self, mean: torch.Tensor) -> None:
         self.head.set_site_mean(mean)
@@ -82,8 +82,7 @@ class PoseStudent(nn.Module):
             # priors are 0 off-object (assemble_inputs), so a 2x2 cell that is partly off-object pools
             # to a shortened prior; its pooled validity (the covered fraction) goes with it
             x = torch.cat([x, self.prior_stem(half["priors"], half["valid_in"])], 1)
-        h = self.encoder(x).flatten(1)
-        if self.cfg.pnp_box:  # the box gives the object's extent (SITE's depth) to a fraction of a pixel
-            h = torch.cat([h, batch_box_features(inputs).to(h.dtype)], 1)
-        rot6d, site = self.head(h, obj_index)
+        # the box gives the object's extent (SITE's depth) to a fraction of a pixel
+        box = batch_box_features(inputs) if self.cfg.pnp_box else None
+        rot6d, site = self.head(self.encoder(x), obj_index, box)
         return {"rot6d": rot6d, "site": site}
