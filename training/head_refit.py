@@ -20,9 +20,8 @@ from collections.abc import Callable, Iterable
 import torch
 
 from .config import LossConfig, ModelConfig
-from .data import collate
+from .input_cache import assembled_batches
 from .losses import supervised_losses, total_loss
-from .modalities import assemble_inputs
 from .models.heads import PatchPnP
 from .models.teacher import pnp_input
 
@@ -60,20 +59,16 @@ def cache_maps(
     model.eval()
     device = device or torch.device("cpu")
     parts = []
-    for epoch in epochs:
-        dataset.set_epoch(epoch)
-        for i in range(0, len(dataset), batch):
-            raw = collate([dataset[j] for j in range(i, min(i + batch, len(dataset)))])
-            b = assemble_inputs(raw, modality, device)
-            o = model(b, b["coords2d"], b["obj_index"], b["extent_m"])
-            rec = {k: raw[k] for k in CACHE_FIELDS}
-            rec |= {"p_nocs": o["nocs"].float().cpu(), "p_mask": o["mask"].float().cpu()}
-            rec |= {"p_rot6d": o["rot6d"].float().cpu(), "p_site": o["site"].float().cpu()}
-            if "normals" in o:
-                rec["p_normals"] = o["normals"].float().cpu()
-            parts.append(rec)
-            if on_batch is not None:
-                on_batch(len(raw["obj_id"]))
+    for raw, b in assembled_batches(dataset, modality, epochs, batch, device):
+        o = model(b, b["coords2d"], b["obj_index"], b["extent_m"])
+        rec = {k: raw[k] for k in CACHE_FIELDS}
+        rec |= {"p_nocs": o["nocs"].float().cpu(), "p_mask": o["mask"].float().cpu()}
+        rec |= {"p_rot6d": o["rot6d"].float().cpu(), "p_site": o["site"].float().cpu()}
+        if "normals" in o:
+            rec["p_normals"] = o["normals"].float().cpu()
+        parts.append(rec)
+        if on_batch is not None:
+            on_batch(len(raw["obj_id"]))
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 

@@ -16,7 +16,7 @@ assembled from) is dropped. At a 64 px ROI with priors a crop and draw take ~0.2
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 
 import torch
 from torch.utils.data import Dataset
@@ -24,10 +24,22 @@ from torch.utils.data import Dataset
 from .data import collate
 from .modalities import assemble_inputs
 
-__all__ = ["CachedDraws", "INPUT_MAPS"]
+__all__ = ["CachedDraws", "INPUT_MAPS", "assembled_batches"]
 
 # the assembled network inputs (``assemble_inputs``), stored in half precision
 INPUT_MAPS = ("pol", "rgb", "aolp", "dolp", "priors", "valid_in")
+
+
+def assembled_batches(
+    dataset, modality: str, epochs: Iterable[int], batch: int, device: torch.device | str = "cpu"
+) -> Iterator[tuple[dict, dict]]:
+    """Every sample of ``dataset`` for each of ``epochs`` (its random draws), in order, in batches of
+    ``batch``: (the collated batch, its ``assemble_inputs`` on ``device``)."""
+    for epoch in epochs:
+        dataset.set_epoch(epoch)
+        for i in range(0, len(dataset), batch):
+            raw = collate([dataset[j] for j in range(i, min(i + batch, len(dataset)))])
+            yield raw, assemble_inputs(raw, modality, device)
 
 
 class CachedDraws(Dataset):
@@ -51,26 +63,19 @@ class CachedDraws(Dataset):
         if draws < 1:
             raise ValueError(f"draws: expected >= 1, got {draws}")
         self.draws, self.draw = int(draws), 0
-        parts: list[dict[str, torch.Tensor]] = []
-        for k in range(self.draws):
-            dataset.set_epoch(k)
-            chunks = []
-            for i in range(0, len(dataset), batch):
-                raw = collate([dataset[j] for j in range(i, min(i + batch, len(dataset)))])
-                b = assemble_inputs(raw, modality, "cpu")
-                b.pop("stokes")
-                chunks.append({k2: (v.half() if k2 in INPUT_MAPS else v) for k2, v in b.items()})
-                if on_batch is not None:
-                    on_batch(len(raw["obj_id"]))
-            parts.append({k2: torch.cat([c[k2] for c in chunks]) for k2 in chunks[0]})
-        self.fields = {k: torch.stack([p[k] for p in parts]) for k in parts[0]}  # (draws, N, ...)
-        self.n = len(dataset)
+        chunks = []
+        for raw, b in assembled_batches(dataset, modality, range(self.draws), batch):
+            chunks.append({k: (v.half() if k in INPUT_MAPS else v) for k, v in b.items() if k != "stokes"})
+            if on_batch is not None:
+                on_batch(len(raw["obj_id"]))
+        # (draws * N, ...) in draw order -> (draws, N, ...)
+        self.fields = {k: torch.cat([c[k] for c in chunks]).unflatten(0, (self.draws, -1)) for k in chunks[0]}
 
     def set_epoch(self, epoch: int) -> None:
         self.draw = int(epoch) % self.draws
 
     def __len__(self) -> int:
-        return self.n
+        return self.fields["obj_id"].shape[1]
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return {k: v[self.draw, i] for k, v in self.fields.items()}
