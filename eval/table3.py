@@ -61,8 +61,8 @@ def table3(
         doc["ablations"] = {}
         for name, summary in ablations.items():
             rows = {}
-            for (obj, v), key in zip(objects.items(), sorted(ref, key=int), strict=True):
-                ad = _ad(summary, key, f"ablation {name}")
+            for obj, v in objects.items():
+                ad = _ad(summary, str(v["obj_id"]), f"ablation {name}")
                 rows[obj] = {"selfsup": ad, "gap_closed": gap_closed(v["lower"], ad, v["upper"])}
             ad = sum(r["selfsup"] for r in rows.values()) / len(rows)
             rows["mean"] = {"selfsup": ad, "gap_closed": gap_closed(mean["lower"], ad, mean["upper"])}
