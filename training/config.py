@@ -312,7 +312,7 @@ class TrainConfig(_Section):
         ge=0,
         description="assemble this many epochs' draws (DZI boxes and augmentation of epochs 0..N-1) of "
         "every training crop once, hold them in memory and train on them (epoch e reads draw e mod N; "
-        "~0.23 MB per crop and draw at a 64 px ROI); 0 = read and assemble every batch.",
+        "~0.25 MB per crop and draw at a 64 px ROI); 0 = read and assemble every batch.",
     )
     model_points: int = Field(
         3000,
