@@ -102,8 +102,10 @@ selfsup-cpu: setup
 	stage render "$$p6d" generate $(CAPTURE_CONFIG) --out "$$out/capture"; \
 	dflags="--preset $(DETECT_PRESET)"; [ -f "$$out/detector/checkpoints/last.pt" ] && dflags=--resume; \
 	stage detector "$$p6d" detect train --data "$$teacher/data" --out "$$out/detector" $$dflags; \
-	for s in train test; do stage "detect $$s" "$$p6d" detect predict --checkpoint "$$out/detector/checkpoints/best.pt" \
-	  --data "$$out/capture" --split $$s --source raw --out "$$out/detections_$$s.json"; done; \
+	for s in train test; do det="$$out/detections_$$s.json"; \
+	  if [ "$$det" -nt "$$out/detector/checkpoints/best.pt" ]; then echo "selfsup-cpu: detect $$s: $$det is newer than the detector, kept"; \
+	  else stage "detect $$s" "$$p6d" detect predict --checkpoint "$$out/detector/checkpoints/best.pt" \
+	    --data "$$out/capture" --split $$s --source raw --out "$$det"; fi; done; \
 	stage lower "$$p6d" pretrain --preset student-cpu --data "$$teacher/data" --out "$$out/student_lower" \
 	  --seed $(SEED) $(STUDENT_FLAGS) $$(resume "$$out/student_lower"); \
 	stage selfsup "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
