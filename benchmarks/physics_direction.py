@@ -11,11 +11,14 @@ teacher's mask in fine-tuning), with signal; the measured DoLP comes from ``--so
 mosaics, as captures give it).
 
     python benchmarks/physics_direction.py DATA [--split test] [--source raw] [--roi 64]
-        [--pixels own|gt|visible|common] [--erode N] [--miss-penalty rho|X] [--max-instances N] [--json OUT]
+        [--pixels own|gt|visible|common] [--erode N] [--miss-penalty rho|X] [--term dolp|aolp]
+        [--max-instances N] [--json OUT]
 
 ``--pixels`` separates what decides the comparison: ``own`` is the specified loss; ``common`` keeps
 only pixels every pose's render covers, so the normals alone decide; ``visible`` uses one fixed set
-for all poses and charges pixels a pose's render misses (a coverage term, not physics).
+for all poses and charges pixels a pose's render misses (a coverage term, not physics). ``--term aolp``
+scores the optional AoLP term (``training.selfsup.physics_aolp``: the DoLP-weighted pi-periodic
+distance to the nearer of the diffuse and specular AoLP) on the same pixels instead of L_physics.
 """
 
 from __future__ import annotations
@@ -30,11 +33,12 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from polarimetry.stokes import aolp
 from training.data import PoseDataset, build_loader
 from training.diffrender import DiffRenderer
 from training.finetune import load_render_mesh
 from training.modalities import assemble_inputs
-from training.selfsup import measured_dolp, physics_dop, physics_dop_error
+from training.selfsup import measured_dolp, physics_aolp, physics_dop, physics_dop_error
 
 KINDS = ("rot5deg", "trans10mm")
 
@@ -61,6 +65,13 @@ def perturbations(R: np.ndarray, sym_axis_obj: np.ndarray | None, rng: np.random
     return out
 
 
+def _term(term: str, phi, rho, normals_cam, K, eta, use) -> torch.Tensor:
+    """Per pose: L_physics (``dolp``) or the AoLP term (``aolp``) over ``use``. Shape: -> (n,)."""
+    if term == "aolp":
+        return physics_aolp(phi, rho, normals_cam, K, eta, use)
+    return physics_dop(rho, normals_cam, K, eta, use)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path)
@@ -83,11 +94,16 @@ def main() -> None:
         help="with --pixels visible: error of a visible pixel the render misses: 'rho' (an unpolarised "
         "prediction, |rho - 0|) or a number",
     )
+    ap.add_argument(
+        "--term", default="dolp", choices=["dolp", "aolp"], help="dolp: L_physics; aolp: the AoLP term"
+    )
     ap.add_argument("--erode", type=int, default=0, help="shrink the visible mask by N pixels first")
     ap.add_argument("--max-instances", type=int, default=0, help="stop after this many (0 = all)")
     ap.add_argument("--smooth", type=int, default=1, help="average the Stokes over N x N before the DoLP")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
+    if a.term == "aolp" and a.pixels == "visible":
+        ap.error("--term aolp: --pixels visible charges misses in DoLP units; use own, gt or common")
     if a.threads:
         torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
@@ -117,6 +133,9 @@ def main() -> None:
             out = renderers[oid].render(Rs, ts, K, (a.roi, a.roi), seed=0)
             visible = F.interpolate(b["mask_visib"][i : i + 1], size=(a.roi, a.roi), mode="nearest")[0, 0] > 0
             rho = measured_dolp(b["stokes"][i : i + 1], a.smooth)[0].expand(n, a.roi, a.roi)
+            phi = aolp(b["stokes"][i].float().mean(1), axis=0).expand(n, a.roi, a.roi)  # colour mean
+            eta = float(b["prior_eta"][i])
+            maps = (phi, rho, out.normals_cam, K, eta)
             valid = visible & (b["valid_in"][i, 0] > 0)
             if a.erode:  # keep pixels whose (2 erode + 1)^2 neighbourhood is all valid
                 k = 2 * a.erode + 1
@@ -128,14 +147,15 @@ def main() -> None:
                 L = (err * valid).flatten(1).sum(1) / valid.sum().clamp_min(1)
             elif a.pixels == "common":
                 common = out.interior.all(0, keepdim=True).expand_as(out.interior)
-                L = physics_dop(rho, out.normals_cam, K, float(b["prior_eta"][i]), common & valid)
+                L = _term(a.term, *maps, common & valid)
             else:
                 interior = out.interior if a.pixels == "own" else out.interior[:1].expand_as(out.interior)
-                L = physics_dop(rho, out.normals_cam, K, float(b["prior_eta"][i]), interior & valid)
+                L = _term(a.term, *maps, interior & valid)
             for (kind, _, _), l in zip(poses[1:], L[1:].tolist(), strict=True):
                 wins.setdefault((names[oid], kind), []).append(float(L[0]) < l)
     rows = {}
-    print(f"L_physics at the GT pose lower than perturbed ({a.data}, {a.split}, source {a.source}, "
+    label = "L_physics" if a.term == "dolp" else "the AoLP term"
+    print(f"{label} at the GT pose lower than perturbed ({a.data}, {a.split}, source {a.source}, "
           f"visib_fract >= 0.5, {done} of {len(ds)} instances, pixels {a.pixels}, smooth {a.smooth}, "
           f"{time.perf_counter() - t0:.0f} s)")  # fmt: skip
     print(f"  {'object':10s} {'rot 5 deg':>14s} {'trans 10 mm':>14s}")

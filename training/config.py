@@ -352,7 +352,12 @@ class FinetuneConfig(_Section):
 
     steps: int = Field(600, ge=1, description="optimiser steps of the fine-tuning run.")
     batch_size: int = Field(8, ge=1, description="crops per step.")
-    lr: float = Field(1e-4, gt=0, description="Adam learning rate (constant after a linear warm-up).")
+    lr: float = Field(
+        3e-4,
+        gt=0,
+        description="Adam learning rate (constant after a linear warm-up). On make selfsup-cpu, 3e-4 "
+        "against 1e-4: the can's ADD(-S) 11.2 -> 22.4 %, the mean 3.8 -> 6.4 %.",
+    )
     warmup_steps: int = Field(20, ge=0, description="linear warm-up steps (from lr * 0.01).")
     w_pseudo: float = Field(
         1.0, ge=0, description="weight of the pseudo-pose term (point matching against the teacher's pose)."
