@@ -356,7 +356,8 @@ class FinetuneConfig(_Section):
         3e-4,
         gt=0,
         description="Adam learning rate (constant after a linear warm-up). On make selfsup-cpu, 3e-4 "
-        "against 1e-4: the can's ADD(-S) 11.2 -> 22.4 %, the mean 3.8 -> 6.4 %.",
+        "(3 seeds) against 1e-4 (1 seed): the can's ADD(-S) 12.2-22.4 % against 11.2 %, the mean "
+        "4.2-6.4 % against 3.8 %; 1e-3 gave 3.0 %.",
     )
     warmup_steps: int = Field(20, ge=0, description="linear warm-up steps (from lr * 0.01).")
     w_pseudo: float = Field(
