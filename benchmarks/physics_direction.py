@@ -33,12 +33,11 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from polarimetry.stokes import aolp
 from training.data import PoseDataset, build_loader
 from training.diffrender import DiffRenderer
 from training.finetune import load_render_mesh
 from training.modalities import assemble_inputs
-from training.selfsup import measured_dolp, physics_aolp, physics_dop, physics_dop_error
+from training.selfsup import measured_aolp, measured_dolp, physics_aolp, physics_dop, physics_dop_error
 
 KINDS = ("rot5deg", "trans10mm")
 
@@ -133,7 +132,7 @@ def main() -> None:
             out = renderers[oid].render(Rs, ts, K, (a.roi, a.roi), seed=0)
             visible = F.interpolate(b["mask_visib"][i : i + 1], size=(a.roi, a.roi), mode="nearest")[0, 0] > 0
             rho = measured_dolp(b["stokes"][i : i + 1], a.smooth)[0].expand(n, a.roi, a.roi)
-            phi = aolp(b["stokes"][i].float().mean(1), axis=0).expand(n, a.roi, a.roi)  # colour mean
+            phi = measured_aolp(b["aolp"][i : i + 1])[0].expand(n, a.roi, a.roi)  # what finetune reads
             eta = float(b["prior_eta"][i])
             maps = (phi, rho, out.normals_cam, K, eta)
             valid = visible & (b["valid_in"][i, 0] > 0)

@@ -363,7 +363,7 @@ class Finetuner:
             if c.w_physics:
                 terms["physics"] = selfsup.physics_dop(rho, normals, K, eta, use, predicted=pred)
             if c.w_aolp:
-                phi = 0.5 * torch.atan2(batch["aolp"][:, 1], batch["aolp"][:, 0])
+                phi = selfsup.measured_aolp(batch["aolp"])
                 terms["aolp"] = selfsup.physics_aolp(phi, rho, normals, K, eta, use, predicted=pred)
         return terms
 

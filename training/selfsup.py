@@ -165,6 +165,15 @@ def measured_dolp(stokes: torch.Tensor, smooth: int = 1) -> torch.Tensor:
     return dolp(S, axis=1)
 
 
+def measured_aolp(aolp_cos_sin: torch.Tensor) -> torch.Tensor:
+    """The measured AoLP phi (radians) of crops from ``assemble_inputs``' ``aolp`` map (cos 2phi,
+    sin 2phi); 0 where that map is 0 (invalid pixels).
+
+    Shape: (B, 2, R, R) -> (B, R, R).
+    """
+    return 0.5 * torch.atan2(aolp_cos_sin[:, 1], aolp_cos_sin[:, 0])
+
+
 def aolp_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """pi-periodic angular distance in [0, pi/2] (radians)."""
     d = torch.remainder(a - b, math.pi)

@@ -103,6 +103,22 @@ def test_physics_terms_vanish_on_the_model_and_grow_off_it():
     assert selfsup.aolp_distance(torch.tensor(0.1), torch.tensor(math.pi - 0.1)).item() == pytest.approx(0.2)
 
 
+def test_measured_aolp_decodes_the_assembled_aolp_map():
+    # the network input's (cos 2phi, sin 2phi) against polarimetry.aolp of the same grey Stokes
+    from polarimetry import aolp
+    from training.modalities import assemble_inputs
+
+    g = torch.Generator().manual_seed(0)
+    S0 = torch.rand(2, 1, 3, 5, 5, generator=g) + 0.5
+    S12 = (torch.rand(2, 2, 3, 5, 5, generator=g) * 2 - 1) * 0.4 * S0
+    stokes = torch.cat([S0, S12], 1)  # (B, 3, C, R, R), DoLP < 0.6
+    b = assemble_inputs({"stokes": stokes}, "polrgb", "cpu")
+    phi = selfsup.measured_aolp(b["aolp"])
+    ref = aolp(stokes.mean(2), axis=1)
+    assert phi.shape == (2, 5, 5)
+    assert selfsup.aolp_distance(phi, ref).max().item() < 1e-5
+
+
 def test_physics_dop_has_gradients_towards_the_normals():
     n, K, hit = _sphere_normals()
     eta = torch.tensor([1.5], dtype=torch.float64)
