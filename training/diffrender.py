@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 __all__ = ["DiffRenderer", "CropRender", "canonical_intrinsics", "VARIANT_CPU"]
-__all__ += ["VARIANT_CUDA"]
+__all__ += ["VARIANT_CUDA", "facing_normals"]
 
 VARIANT_CPU = "llvm_ad_rgb"
 VARIANT_CUDA = "cuda_ad_rgb"
@@ -68,6 +68,14 @@ class CropRender(NamedTuple):
 def canonical_intrinsics(height: int, width: int) -> np.ndarray:
     """K0 of the renderer's fixed sensor: f = width, principal point at the image centre. (3, 3) float64."""
     return np.array([[width, 0.0, (width - 1) / 2], [0.0, width, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def facing_normals(si, d):
+    """Shading normals of ray hits turned to face the ray (back faces negated), as the dataset's normal
+    maps (``datagen.render.ground_truth``). si: ``mi.SurfaceInteraction3f``; d: the ray directions."""
+    import drjit as dr
+
+    return dr.select(dr.dot(si.n, d) > 0, -si.sh_frame.n, si.sh_frame.n)
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -246,7 +254,7 @@ class DiffRenderer:
             masks.append(1.0 - img[:, :, 0])
             si = slot.scene.ray_intersect(rays, ray_flags=mi.RayFlags.All, coherent=True)
             hit = si.is_valid()
-            n = dr.select(dr.dot(si.n, rays.d) > 0, -si.sh_frame.n, si.sh_frame.n)  # back face: flip
+            n = facing_normals(si, rays.d)
             n = dr.select(hit, n, 0.0)
             nmaps.append(mi.TensorXf(dr.ravel(n), shape=(H, W, 3)))
             hits.append(mi.TensorXf(dr.select(hit, 1.0, 0.0), shape=(H, W)))

@@ -18,6 +18,7 @@ from training.boxfit import (
 from training.data import PoseDataset, build_loader
 from training.pose import allo_to_ego, ego_to_allo
 from training.predict import box_translation, decode_pose, predict
+from training.templates import fibonacci_sphere
 
 from .fixtures import make_tiny_dataset
 from .test_predict import trained  # noqa: F401 (the module fixture: a tiny dataset and checkpoint)
@@ -27,11 +28,7 @@ K = np.array([[450.0, 0, 160.3], [0, 450.0, 127.6], [0, 0, 1]])
 
 def _sphere(radius_m: float, n: int = 20000) -> np.ndarray:
     """Fibonacci points on a sphere about the origin. Shape: -> (n, 3)."""
-    i = np.arange(n) + 0.5
-    z = 1 - 2 * i / n
-    phi = np.pi * (1 + 5**0.5) * i
-    r = np.sqrt(1 - z**2)
-    return radius_m * np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    return radius_m * fibonacci_sphere(n)
 
 
 def _sphere_box(radius_m: float, z_m: float, quantise: bool) -> list[float]:
