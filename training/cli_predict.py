@@ -46,6 +46,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="site: the network's translation | box: fitted to the input box at the predicted rotation "
         "(all four edges, else three with the fourth occluded, else the network's; README, Teacher protocol)",
     )
+    p.add_argument(
+        "--rotation",
+        default="net",
+        choices=["net", "template"],
+        help="net: the network's rotation | template: a teacher's predicted normals and mask matched to "
+        "rendered views of the model, where the match scores at least --template-min-score (README, "
+        "Teacher protocol)",
+    )
+    p.add_argument(
+        "--template-min-score",
+        type=float,
+        default=None,
+        help="with --rotation template: keep the network's rotation below this match score (default 0.45)",
+    )
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to run the network")
     p.add_argument("--batch-size", type=int, default=16, help="crops per forward pass")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
@@ -71,7 +85,11 @@ def run(args) -> int:
         raise UserError(f"split '{args.split}' not found", str(args.data / args.split))
     # these options are predict()'s keyword arguments of the same names
     keys = ("detections", "device", "batch_size", "workers", "source", "min_score", "best_per_object")
-    opts = {k: getattr(args, k) for k in keys + ("translation",)}
+    opts = {k: getattr(args, k) for k in keys + ("translation", "rotation")}
+    if args.template_min_score is not None:
+        if args.rotation != "template":
+            raise UserError("needs --rotation template", "--template-min-score")
+        opts["template_min_score"] = args.template_min_score
     report: dict = {}
     try:
         n = predict(
@@ -91,4 +109,7 @@ def run(args) -> int:
     if "translation" in report:
         kinds = ", ".join(f"{k} {v}" for k, v in report["translation"].items())
         print(f"predict: translation fitted to the box: {kinds}")
+    if "rotation" in report:
+        r = report["rotation"]
+        print(f"predict: rotation from templates {r['template']}, from the network {r['net']}")
     return 0

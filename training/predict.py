@@ -2,9 +2,10 @@
 teacher) writing.
 
 Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z; the frame's K, the ROI, the
-object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). With ``translation="box"``, t is
-then fitted to the input box at the predicted R_allo (``training.boxfit``), SITE's t where the fit
-is refused. The CSV holds R_cam_obj
+object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). With ``rotation="template"``
+(a teacher), R_allo is instead the best match of the predicted normals and mask in a bank of rendered
+views of the model (``training.templates``). With ``translation="box"``, t is then fitted to the input
+box at R_allo (``training.boxfit``), SITE's t where the fit is refused. The CSV holds R_cam_obj
 row-major and t in mm; the ROI npz the predicted normals and mask probability resampled to 64 x 64
 over the ROI square. A checkpoint estimates the objects it was trained on (``obj_ids``), which may
 be some of the dataset's: rows are written for those only.
@@ -28,7 +29,7 @@ from .checkpoint import CheckpointError, load_checkpoint
 from .config import from_dict
 from .modalities import assemble_inputs
 from .models import build_model
-from .pose import allo_to_ego, rot6d_to_matrix, site_decode
+from .pose import allo_to_ego, matrix_to_rot6d, rot6d_to_matrix, site_decode
 
 
 def decode_pose(out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -50,6 +51,68 @@ def decode_pose(out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 TRANSLATIONS = ("site", "box")
+ROTATIONS = ("net", "template")
+# below this match score the network's rotation is kept: the plateau of benchmarks/templates.py --gate
+# on make teacher-cpu's val split (0.4-0.5; thin objects' masks score 0.2-0.25 and match badly)
+TEMPLATE_MIN_SCORE = 0.45
+
+
+def template_banks(
+    data_root: str | Path, obj_ids: list[int], views: tuple[int, int] | None = None, progress: bool = True
+) -> dict:
+    """{obj_id: ``training.templates.TemplateBank``} of the dataset's models (the PLY's normals, as the
+    renderer and the dataset's normal maps use); ``views``: (view directions, in-plane angles), None:
+    ``training.templates.DEFAULT_VIEWS``."""
+    from datagen.layout import read_models_info
+
+    from .finetune import load_render_mesh  # lazy: finetune imports this module
+    from .templates import DEFAULT_VIEWS, render_bank
+
+    info = read_models_info(data_root)
+    banks, bar = {}, None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(obj_ids), desc="template banks", unit="object", dynamic_ncols=True)
+    for oid in obj_ids:
+        v, f, n = load_render_mesh(data_root, oid)
+        banks[oid] = render_bank(v, f, n, float(info[oid]["diameter"]), *(views or DEFAULT_VIEWS))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return banks
+
+
+def template_rot6d(
+    out: dict,
+    batch: dict,
+    t_site_m: torch.Tensor,
+    banks: dict,
+    size: int = ROI_SIZE,
+    return_scores: bool = False,
+):
+    """The network's rot6d replaced by each crop's best template (``training.templates``), matched with
+    its predicted normals and mask at the SITE translation.
+
+    Shape: out normals (B, 3, O, O), mask (B, 1, O, O); batch K (B, 3, 3), roi_center_px (B, 2),
+    roi_size_px (B,), obj_id (B,); t_site_m (B, 3) -> rot6d (B, 6) float32 (allocentric), and with
+    ``return_scores`` the match scores (B,) float64.
+    """
+    from .templates import match_rotations
+
+    normals, mask = roi_maps(out, size)
+    c, s = batch["roi_center_px"].double().cpu().numpy(), batch["roi_size_px"].double().cpu().numpy()
+    roi = np.concatenate([c - s[:, None] / 2, c + s[:, None] / 2], 1)
+    K = batch["K"].double().cpu().numpy()
+    t_mm = t_site_m.detach().double().cpu().numpy() * 1e3
+    obj = batch["obj_id"].cpu().numpy()
+    R_allo, scores = np.zeros((len(obj), 3, 3)), np.zeros(len(obj))
+    for oid in np.unique(obj):
+        i = np.flatnonzero(obj == oid)
+        R_allo[i], scores[i] = match_rotations(banks[int(oid)], mask[i], normals[i], roi[i], K[i], t_mm[i])
+    rot6d = matrix_to_rot6d(torch.from_numpy(R_allo)).float()
+    return (rot6d, scores) if return_scores else rot6d
 
 
 def box_translation(
@@ -171,21 +234,35 @@ def predict(
     translation: str = "site",
     box_fit: BoxFitConfig | None = None,
     report: dict | None = None,
+    rotation: str = "net",
+    template_views: tuple[int, int] | None = None,
+    template_min_score: float = TEMPLATE_MIN_SCORE,
 ) -> int:
     """Run a checkpoint over a split (GT boxes, or detections when given); write the CSV and, for a
     teacher (a model that predicts masks and normals), the ROI npz beside it. ``labels=False``: open
     no label file (detections required), as ``PoseDataset``. ``translation``: "site" (the network's)
-    or "box" (fitted to the input box, ``box_translation``). ``report``, when given, receives
-    ``translation`` {kind: count} (``FIT_KINDS``, "box" only).
+    or "box" (fitted to the input box, ``box_translation``). ``rotation``: "net" (the network's) or
+    "template" (a teacher's maps matched to rendered views, ``template_rot6d``, where the match scores at
+    least ``template_min_score``, else the network's; ``template_views``: the bank's view directions and
+    in-plane angles). ``report``, when given, receives
+    ``translation`` {kind: count} (``FIT_KINDS``, "box" only) and ``rotation`` {"template", "net"}
+    counts ("template" only).
 
     Returns the number of estimates written. The files are written atomically after all
     predictions succeeded, so a failure leaves no partial output.
     """
     if translation not in TRANSLATIONS:
         raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
+    if rotation not in ROTATIONS:
+        raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
+    if rotation == "template" and m.kind != "teacher":
+        raise CheckpointError(
+            f"{checkpoint}: rotation 'template' matches a teacher's predicted normals and mask; this "
+            f"checkpoint is a {m.kind}, which predicts the pose only"
+        )
     obj_ids = [int(o) for o in ckpt["obj_ids"]]
     ds = tdata.PoseDataset(
         data_root,
@@ -205,7 +282,8 @@ def predict(
     hulls_m = {}
     if translation == "box":  # metres, as the network's translation
         hulls_m = model_hulls_m(ds.reader, obj_ids)
-    fit_counts = dict.fromkeys(FIT_KINDS, 0)
+    banks = template_banks(data_root, obj_ids, template_views, progress) if rotation == "template" else {}
+    fit_counts, n_template = dict.fromkeys(FIT_KINDS, 0), 0
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []
     it = loader
@@ -218,6 +296,12 @@ def predict(
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
         R, t_m = decode_pose(out, batch)
+        if rotation == "template":  # the network's rotation where the best template scores low
+            rot6d, score = template_rot6d(out, batch, t_m, banks, return_scores=True)
+            use = torch.from_numpy(score >= template_min_score)
+            out = {**out, "rot6d": torch.where(use[:, None], rot6d, out["rot6d"].float())}
+            R, t_m = decode_pose(out, batch)
+            n_template += int(use.sum())
         if translation == "box":
             R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit or BoxFitConfig())
             for k in kinds:
@@ -248,6 +332,8 @@ def predict(
                 masks.append(maps[1][i])
     if report is not None and translation == "box":
         report["translation"] = fit_counts
+    if report is not None and rotation == "template":
+        report["rotation"] = {"template": n_template, "net": len(est) - n_template}
     out_csv = Path(out_csv)
     if not with_maps:  # poses only: no ROI maps to score (evaluate --roi names the missing file)
         roi_npz_path(out_csv).unlink(missing_ok=True)  # a stale one would be scored with these poses

@@ -12,7 +12,7 @@ from polar6d.cli import main as cli_main
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import resolve
 from training.data import PoseDataset, build_loader
-from training.predict import decode_pose, pose_errors
+from training.predict import decode_pose, pose_errors, predict
 from training.trainer import Trainer
 
 from .fixtures import OBJ_CYL, gt_detections, make_tiny_dataset
@@ -173,3 +173,31 @@ def test_checkpoint_from_before_the_new_site_target_is_rejected(trained, tmp_pat
     err = capsys.readouterr().err.strip()
     assert str(path) in err and "SITE statistics" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "r.csv").exists()
+
+
+def test_predict_rotation_template_keeps_the_translation_and_picks_bank_views(trained, tmp_path):
+    from training.pose import view_rotation
+    from training.templates import view_rotations
+
+    root, ckpt = trained
+    net, tpl = tmp_path / "net.csv", tmp_path / "tpl.csv"
+    predict(ckpt, root, "train", net, progress=False)
+    opts = {"progress": False, "rotation": "template", "template_views": (40, 8)}
+    report: dict = {}
+    predict(ckpt, root, "train", tpl, template_min_score=-1.0, report=report, **opts)  # every crop
+    a, b = read_bop_results(net), read_bop_results(tpl)
+    assert len(a) == len(b) > 0
+    assert report["rotation"] == {"template": len(a), "net": 0}
+    bank = view_rotations(40, 8)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(y.t_mm, x.t_mm, atol=1e-9)  # SITE's translation stays
+        R_allo = view_rotation(torch.from_numpy(y.t_mm)).numpy().T @ y.R
+        assert np.abs(bank - R_allo).max(axis=(1, 2)).min() < 1e-5  # one of the bank's views
+    # a score no match reaches keeps the network's rotation everywhere
+    predict(ckpt, root, "train", tpl, template_min_score=2.0, report=report, **opts)
+    assert report["rotation"] == {"template": 0, "net": len(a)}
+    for x, y in zip(a, read_bop_results(tpl), strict=True):
+        np.testing.assert_allclose(y.R, x.R, atol=1e-6)
+    with pytest.raises(ValueError, match="rotation: must be one of"):
+        predict(ckpt, root, "train", tmp_path / "y.csv", rotation="pnp", progress=False)
+    assert not (tmp_path / "y.csv").exists()
