@@ -298,7 +298,8 @@ def predict(
         R, t_m = decode_pose(out, batch)
         if rotation == "template":  # the network's rotation where the best template scores low
             rot6d, score = template_rot6d(out, batch, t_m, banks, return_scores=True)
-            use = torch.from_numpy(score >= template_min_score)
+            use = torch.from_numpy(score >= template_min_score).to(out["rot6d"].device)
+            rot6d = rot6d.to(out["rot6d"].device)
             out = {**out, "rot6d": torch.where(use[:, None], rot6d, out["rot6d"].float())}
             R, t_m = decode_pose(out, batch)
             n_template += int(use.sum())
