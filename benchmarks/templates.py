@@ -29,7 +29,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training import data as tdata  # noqa: E402
 from training.modalities import assemble_inputs  # noqa: E402
-from training.predict import decode_pose, load_model, pose_errors, template_banks, template_rot6d  # noqa: E402
+from training.predict import (  # noqa: E402
+    decode_pose,
+    load_model,
+    pose_errors,
+    roi_maps,
+    template_banks,
+    template_rot6d,
+)
 from training.templates import DEFAULT_VIEWS  # noqa: E402
 
 
@@ -71,7 +78,9 @@ def main() -> int:
             batch = assemble_inputs(raw, m.modality, torch.device("cpu"))
             out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
             R_net, t_site = decode_pose(out, batch)
-            maps = out if a.maps == "pred" else {"normals": batch["normals"], "mask": batch["mask_visib"]}
+            maps = roi_maps(
+                out if a.maps == "pred" else {"normals": batch["normals"], "mask": batch["mask_visib"]}
+            )
             t1 = time.perf_counter()
             rot6d, score = template_rot6d(maps, batch, t_site, banks, return_scores=True)
             t_match += time.perf_counter() - t1
@@ -97,8 +106,8 @@ def main() -> int:
         cells = "".join(f"{v:>15.1f}" for v in vals)
         print(f"{label:<12}{len(r):>5}{cells}{np.median(r[:, 4]):>11.3f}")
     mean = np.mean(means, axis=0)
-    print(f"{'mean':<12}{sum(len(v) for v in rows.values()):>5}" + "".join(f"{v:>15.1f}" for v in mean))
     n = sum(len(v) for v in rows.values())
+    print(f"{'mean':<12}{n:>5}" + "".join(f"{v:>15.1f}" for v in mean))
     print(f"ratio template / network, mean ad_gt_t: {mean[1] / max(mean[0], 1e-9):.2f}")
     per_crop_ms = 1e3 * t_match / max(n, 1)
     print(f"bank {t_bank:.1f} s for {len(banks)} objects; matching {per_crop_ms:.1f} ms per crop")

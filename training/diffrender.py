@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 __all__ = ["DiffRenderer", "CropRender", "canonical_intrinsics", "VARIANT_CPU"]
-__all__ += ["VARIANT_CUDA", "facing_normals"]
+__all__ += ["VARIANT_CUDA", "facing_normals", "activate_variant", "positions_key"]
 
 VARIANT_CPU = "llvm_ad_rgb"
 VARIANT_CUDA = "cuda_ad_rgb"
@@ -110,7 +110,7 @@ class _CropScene:
         mesh = mi.Mesh("object", n_vertices, len(faces), props=props, has_vertex_normals=True)
         mp = mi.traverse(mesh)
         mp["faces"] = mi.UInt32(faces.ravel())
-        mp[_positions_key(mp, "")] = mi.Float(np.tile([0.0, 0.0, 1.0], n_vertices).astype(np.float32))
+        mp[positions_key(mp, "")] = mi.Float(np.tile([0.0, 0.0, 1.0], n_vertices).astype(np.float32))
         mp["vertex_normals"] = mi.Float(normals.ravel())
         mp.update()
         fx = canonical_intrinsics(height, width)[0, 0]
@@ -140,11 +140,23 @@ class _CropScene:
             }
         )
         self.params = mi.traverse(self.scene)
-        self.key_positions = _positions_key(self.params, "object.")
+        self.key_positions = positions_key(self.params, "object.")
         self.key_normals = "object.vertex_normals"
 
 
-def _positions_key(params, prefix: str) -> str:
+def activate_variant(variant: str):
+    """Mitsuba with ``variant`` active (switched only when another one is); RuntimeError when this
+    build lacks it. Returns the ``mitsuba`` module."""
+    import mitsuba as mi
+
+    if mi.variant() != variant:
+        if variant not in mi.variants():
+            raise RuntimeError(f"Mitsuba lacks the {variant} variant (has {mi.variants()})")
+        mi.set_variant(variant)
+    return mi
+
+
+def positions_key(params, prefix: str) -> str:
     """The vertex buffer's name: ``vertex_positions`` in Mitsuba 3.9, ``positions`` after it."""
     for name in ("vertex_positions", "positions"):
         if prefix + name in params:
@@ -208,13 +220,7 @@ class DiffRenderer:
 
     # -- Mitsuba side -------------------------------------------------------------------------
     def _activate(self):
-        import mitsuba as mi
-
-        if mi.variant() != self.variant:
-            if self.variant not in mi.variants():
-                raise RuntimeError(f"Mitsuba lacks the {self.variant} variant (has {mi.variants()})")
-            mi.set_variant(self.variant)
-        return mi
+        return activate_variant(self.variant)
 
     def _slots(self, batch: int, hw: tuple[int, int]) -> list[_CropScene]:
         pool = self._scenes.setdefault(hw, [])

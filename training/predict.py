@@ -85,23 +85,22 @@ def template_banks(
 
 
 def template_rot6d(
-    out: dict,
+    maps: tuple[np.ndarray, np.ndarray],
     batch: dict,
     t_site_m: torch.Tensor,
     banks: dict,
-    size: int = ROI_SIZE,
     return_scores: bool = False,
 ):
-    """The network's rot6d replaced by each crop's best template (``training.templates``), matched with
-    its predicted normals and mask at the SITE translation.
+    """Each crop's best template (``training.templates``) as rot6d, matched with its ROI maps (``roi_maps``
+    of the network's output: its predicted normals and mask) at the SITE translation.
 
-    Shape: out normals (B, 3, O, O), mask (B, 1, O, O); batch K (B, 3, 3), roi_center_px (B, 2),
+    Shape: maps (normals (B, R, R, 3), mask (B, R, R)); batch K (B, 3, 3), roi_center_px (B, 2),
     roi_size_px (B,), obj_id (B,); t_site_m (B, 3) -> rot6d (B, 6) float32 (allocentric), and with
     ``return_scores`` the match scores (B,) float64.
     """
     from .templates import match_rotations
 
-    normals, mask = roi_maps(out, size)
+    normals, mask = maps
     c, s = batch["roi_center_px"].double().cpu().numpy(), batch["roi_size_px"].double().cpu().numpy()
     roi = np.concatenate([c - s[:, None] / 2, c + s[:, None] / 2], 1)
     K = batch["K"].double().cpu().numpy()
@@ -296,8 +295,9 @@ def predict(
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
         R, t_m = decode_pose(out, batch)
+        maps = roi_maps(out) if with_maps else None  # the teacher's: written to the npz, matched here
         if rotation == "template":  # the network's rotation where the best template scores low
-            rot6d, score = template_rot6d(out, batch, t_m, banks, return_scores=True)
+            rot6d, score = template_rot6d(maps, batch, t_m, banks, return_scores=True)
             use = torch.from_numpy(score >= template_min_score).to(out["rot6d"].device)
             rot6d = rot6d.to(out["rot6d"].device)
             out = {**out, "rot6d": torch.where(use[:, None], rot6d, out["rot6d"].float())}
@@ -307,7 +307,6 @@ def predict(
             R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit or BoxFitConfig())
             for k in kinds:
                 fit_counts[k] += 1
-        maps = roi_maps(out) if with_maps else None
         dt = (time.perf_counter() - t0) / R.shape[0]
         score = batch.get("score", torch.ones(R.shape[0]))
         c, s = batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu()

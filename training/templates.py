@@ -3,9 +3,9 @@ of rendered views of the CAD model (LINEMOD-style, with normals instead of gradi
 
 Why: the learned Patch-PnP head generalises poorly for the objects whose turn about their main axis
 only a small part shows (the cup's handle, the teapot's spout). Trained on *ground-truth* maps it
-reaches test ``ad_gt_t`` 27 % / 39 % on them; this matcher on the same ground-truth maps reaches
-46 % / 64 %, and 38 % / 54 % on ground-truth maps blurred to the teacher's 16 x 16 output (README,
-"Teacher protocol"). It needs no training and no labels, so it also runs on captures.
+reaches test ``ad_gt_t`` 27 % / 39 % on them; this matcher reaches 42.5 % / 43.7 % on ground-truth
+maps at the teacher's 16 x 16 output, with no training (``benchmarks/templates.py --maps gt``; README,
+"Teacher protocol"). It needs no labels, so it also runs on captures.
 
 Bank (``render_bank``): allocentric views, i.e. the object origin on the optical axis at distance
 ``z0_mm`` = 8 diameters, rotations R_allo from ``view_rotations`` (view directions on a Fibonacci
@@ -101,16 +101,12 @@ def view_rotations(n_views: int, n_inplane: int) -> np.ndarray:
 
 
 def _mitsuba_scene(vertices_mm: np.ndarray, faces: np.ndarray, vertex_normals: np.ndarray):
-    import mitsuba as mi
+    from .diffrender import VARIANT_CPU, activate_variant, positions_key
 
-    from .diffrender import VARIANT_CPU
-
-    if mi.variant() != VARIANT_CPU:
-        mi.set_variant(VARIANT_CPU)
+    mi = activate_variant(VARIANT_CPU)
     mesh = mi.Mesh("object", len(vertices_mm), len(faces), has_vertex_normals=True)
     p = mi.traverse(mesh)
-    key = next(k for k in ("vertex_positions", "positions") if k in p)
-    p[key] = mi.Float(np.asarray(vertices_mm, np.float32).ravel())
+    p[positions_key(p, "")] = mi.Float(np.asarray(vertices_mm, np.float32).ravel())
     p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
     p["vertex_normals"] = mi.Float(np.asarray(vertex_normals, np.float32).ravel())
     p.update()
