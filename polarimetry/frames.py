@@ -40,9 +40,10 @@ def _frames_torch(K: torch.Tensor, height: int, width: int) -> RayFrames:
     uv1 = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (H, W, 3)
     Kinv = torch.linalg.inv(K)  # (..., 3, 3)
     d = torch.einsum("...ij,hwj->...hwi", Kinv, uv1)
-    d = d / torch.linalg.norm(d, dim=-1, keepdim=True)
+    # rsqrt of the summed squares: torch.linalg.norm over a last axis of 3 is ~10x slower on CPU
+    d = d * torch.rsqrt((d * d).sum(-1, keepdim=True))
     x = torch.stack([d[..., 2], torch.zeros_like(d[..., 0]), -d[..., 0]], dim=-1)
-    x = x / torch.linalg.norm(x, dim=-1, keepdim=True)
+    x = x * torch.rsqrt((x * x).sum(-1, keepdim=True))
     y = torch.linalg.cross(d, x, dim=-1)
     return RayFrames(d, x, y)
 

@@ -1,50 +1,46 @@
 """Differentiable renderer for self-supervision (S2P3): object pose -> silhouette and normal map per crop.
 
-How it works (docs/diffrender.md has the measurements):
+How it works (docs/diffrender.md has the derivation and the measurements):
 
-* Mitsuba 3 in ``llvm_ad_rgb`` (``cuda_ad_rgb`` for CUDA tensors): the projective integrators do not
-  run in the polarised variants, so nothing polarised is rendered here. The polarisation the normals
-  imply comes from ``polarimetry.inverse_model``, the function the rest of the project uses
-  (``training.selfsup.physics_dop``).
-* Geometry moves, the sensor does not: only moving vertices get boundary gradients (sensor and
-  instance transforms do not). Each crop's mesh is put into the OpenCV camera frame by its pose
-  (p_cam = R_cam_obj p_obj + t_cam_obj, mm) and then by M = K0^-1 K_crop, K0 a fixed canonical
-  camera. M keeps z and maps the ray of pixel (u, v) under K_crop onto the ray of the same pixel under
-  K0, so the canonical sensor sees exactly the silhouette K_crop would (fx != fy and skew included),
-  and every crop is rendered by the same sensor: no sensor parameter changes between calls.
-* Silhouette: ``direct_projective`` (continuous and indirect terms off: ``sppc = sppi = 0``) of a
-  black object in front of a white constant environment; mask = 1 - image, i.e. the pixel's coverage
-  (box filter, ``spp`` samples, MC estimate) with boundary gradients.
-* Normals: one ray per pixel centre cast in Dr.Jit (``scene.ray_intersect``), the shading normal
-  interpolated from the vertex normals R_cam_obj n_obj (set directly, so the shear M never touches
-  them), negated on back faces as in ``datagen.render.ground_truth`` (docs/conventions.md, "Frames").
-  These carry interior gradients only; the mask supplies the boundary signal.
-* One scene per crop slot, built once and reused (vertex buffers replaced through ``mi.traverse``);
-  the scene graph never changes, so kernels compile on the first call only.
-* torch <-> Dr.Jit through ``drjit.wrap(source="torch", target="drjit")``.
+* Mitsuba 3 in ``llvm_ad_rgb`` (``cuda_ad_rgb`` for CUDA tensors) ray casts one static scene per
+  object: the mesh in its own frame (mm), built once. Each crop's rays are moved into the object frame
+  by its pose (o = -R^T t, d = R^T K^-1 (u, v, 1)), so no vertex buffer or acceleration structure
+  changes between calls and every crop of a batch is cast in the same launch. Nothing polarised is
+  rendered: the polarisation the normals imply comes from ``polarimetry.inverse_model``, the function
+  the rest of the project uses (``training.selfsup.physics_dop``).
+* Normals: one ray per pixel centre. The hit triangle's intersection is recomputed in Dr.Jit with
+  the pose attached (Moller-Trumbore), so the interpolated vertex normal n_cam = R n_obj(b1, b2)
+  carries the interior gradient: the rotation of the normal and the hit point sliding over the
+  triangle. Back faces are negated as in ``datagen.render.ground_truth`` (docs/conventions.md).
+* Silhouette: the coverage of each pixel (box filter) is a Monte Carlo estimate from ``spp`` jittered
+  rays. Its derivative is an integral over the silhouette's boundary (Li et al. 2018, "Differentiable
+  Monte Carlo ray tracing through edge sampling"): the mesh edges whose two faces turn opposite ways to
+  the camera (and open edges) are sampled by projected length, a sample is kept where the rays just
+  inside and just outside the edge disagree (so occluded and interior edges drop out), and its image
+  point x(pose), projected in Dr.Jit with the pose attached, adds n . (x - detach(x)) * length to its
+  pixel's coverage: zero in value, the boundary term in gradient.
+* torch <-> Dr.Jit through ``drjit.wrap(source="torch", target="drjit")``: the pose enters Dr.Jit with
+  its gradient and the normals and edge points come back with theirs. A backward needs no Mitsuba
+  state, so it is right for any earlier ``render`` call and under any active variant.
 
 Mitsuba has one active variant per process and switching costs about 0.3 s, so ``render`` activates
-this renderer's variant only when another one is active and does not switch back; a backward pass
-re-activates it too. The scenes hold the geometry of the last ``render`` call: backpropagating
-through an earlier call raises (``RuntimeError``) instead of returning gradients of the wrong pose.
+this renderer's variant only when another one is active and does not switch back.
 """
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-__all__ = ["DiffRenderer", "CropRender", "canonical_intrinsics", "VARIANT_CPU"]
-__all__ += ["VARIANT_CUDA", "facing_normals", "activate_variant", "positions_key"]
+__all__ = ["DiffRenderer", "CropRender", "VARIANT_CPU", "VARIANT_CUDA", "facing_normals"]
+__all__ += ["activate_variant", "positions_key", "static_scene", "silhouette_edges"]
 
 VARIANT_CPU = "llvm_ad_rgb"
 VARIANT_CUDA = "cuda_ad_rgb"
-CV_TO_MITSUBA_CAM = np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV camera axes -> Mitsuba's (x left, y up)
-NEAR_CLIP = 1e-2  # in the mesh's units (mm)
-FAR_CLIP = 1e7
+NEAR_MM = 1e-2  # edges closer to the camera plane than this are not sampled
+EDGE_EPS_PX = 1e-2  # an edge sample's occlusion probe sits this far outside it
 
 
 class CropRender(NamedTuple):
@@ -65,83 +61,32 @@ class CropRender(NamedTuple):
     interior: torch.Tensor
 
 
-def canonical_intrinsics(height: int, width: int) -> np.ndarray:
-    """K0 of the renderer's fixed sensor: f = width, principal point at the image centre. (3, 3) float64."""
-    return np.array([[width, 0.0, (width - 1) / 2], [0.0, width, (height - 1) / 2], [0.0, 0.0, 1.0]])
-
-
-def facing_normals(si, d):
-    """Shading normals of ray hits turned to face the ray (back faces negated), as the dataset's normal
-    maps (``datagen.render.ground_truth``). si: ``mi.SurfaceInteraction3f``; d: the ray directions."""
+def facing_normals(n_geo, n_shading, d):
+    """Shading normals of ray hits turned to face the ray (negated on back faces), as the dataset's normal
+    maps (``datagen.render.ground_truth``). n_geo: geometric normals; n_shading: interpolated vertex
+    normals; d: ray directions (Dr.Jit 3-vectors, e.g. ``si.n``, ``si.sh_frame.n``, ``ray.d``)."""
     import drjit as dr
 
-    return dr.select(dr.dot(si.n, d) > 0, -si.sh_frame.n, si.sh_frame.n)
+    return dr.select(dr.dot(n_geo, d) > 0, -n_shading, n_shading)
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals of a triangle mesh (for meshes given without normals)."""
+def _mat_vec(m, x):
+    """M x for M given as 9 row-major entries (Dr.Jit arrays) and x a 3-vector. -> 3 arrays."""
+    return [m[3 * i] * x[0] + m[3 * i + 1] * x[1] + m[3 * i + 2] * x[2] for i in range(3)]
+
+
+def _mat_t_vec(m, x):
+    """M^T x for M given as 9 row-major entries (Dr.Jit arrays) and x a 3-vector. -> 3 arrays."""
+    return [m[j] * x[0] + m[3 + j] * x[1] + m[6 + j] * x[2] for j in range(3)]
+
+
+def _area_weighted_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh (for meshes given without normals). (V, 3)."""
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 x area
     n = np.zeros_like(v)
     for k in range(3):
         np.add.at(n, f[:, k], fn)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-
-
-class _BackwardGuard(torch.autograd.Function):
-    """Identity on the outputs; on the way back, before Dr.Jit runs, calls ``check`` (variant, staleness)."""
-
-    @staticmethod
-    def forward(ctx, check, *tensors):
-        ctx.check = check
-        return tuple(t.view_as(t) for t in tensors)
-
-    @staticmethod
-    def backward(ctx, *grads):
-        ctx.check()
-        return (None, *grads)
-
-
-class _CropScene:
-    """One crop slot: a scene (black mesh, white constant environment, canonical sensor) and its params."""
-
-    def __init__(self, mi, n_vertices: int, faces: np.ndarray, normals: np.ndarray, height: int, width: int):
-        props = mi.Properties()
-        props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}})
-        mesh = mi.Mesh("object", n_vertices, len(faces), props=props, has_vertex_normals=True)
-        mp = mi.traverse(mesh)
-        mp["faces"] = mi.UInt32(faces.ravel())
-        mp[positions_key(mp, "")] = mi.Float(np.tile([0.0, 0.0, 1.0], n_vertices).astype(np.float32))
-        mp["vertex_normals"] = mi.Float(normals.ravel())
-        mp.update()
-        fx = canonical_intrinsics(height, width)[0, 0]
-        self.scene = mi.load_dict(
-            {
-                "type": "scene",
-                "integrator": {"type": "direct_projective", "sppc": 0, "sppi": 0},
-                "sensor": {
-                    "type": "perspective",
-                    "fov_axis": "x",
-                    "fov": math.degrees(2.0 * math.atan(width / (2.0 * fx))),
-                    "near_clip": NEAR_CLIP,
-                    "far_clip": FAR_CLIP,
-                    "to_world": mi.ScalarTransform4f(CV_TO_MITSUBA_CAM.tolist()),
-                    "film": {
-                        "type": "hdrfilm",
-                        "width": width,
-                        "height": height,
-                        "rfilter": {"type": "box"},
-                        "sample_border": True,
-                        "pixel_format": "rgb",
-                    },
-                    "sampler": {"type": "independent", "sample_count": 4},
-                },
-                "object": mesh,
-                "environment": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}},
-            }
-        )
-        self.params = mi.traverse(self.scene)
-        self.key_positions = positions_key(self.params, "object.")
-        self.key_normals = "object.vertex_normals"
 
 
 def activate_variant(variant: str):
@@ -164,6 +109,43 @@ def positions_key(params, prefix: str) -> str:
     raise RuntimeError(f"Mitsuba mesh exposes no vertex positions (keys: {list(params.keys())})")
 
 
+def static_scene(vertices_mm: np.ndarray, faces: np.ndarray, normals: np.ndarray, variant: str = VARIANT_CPU):
+    """A Mitsuba scene holding only the mesh, in its own frame, for ray casting. -> (mi, scene, mesh)."""
+    mi = activate_variant(variant)
+    mesh = mi.Mesh("object", len(vertices_mm), len(faces), has_vertex_normals=True)
+    p = mi.traverse(mesh)
+    p[positions_key(p, "")] = mi.Float(np.asarray(vertices_mm, np.float32).ravel())
+    p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    p["vertex_normals"] = mi.Float(np.asarray(normals, np.float32).ravel())
+    p.update()
+    return mi, mi.load_dict({"type": "scene", "object": mesh}), mesh
+
+
+def silhouette_edges(v: np.ndarray, f: np.ndarray):
+    """The mesh's edges for silhouette sampling, on vertices welded by position (seams of split vertices
+    are not open edges). -> (ends (E, 2) vertex ids, third (E,) the other vertex of the first adjacent
+    face (it marks the edge's inner side), faces (E, 2) adjacent face ids, always (E,) bool: open or
+    non-manifold edges, candidates from every view)."""
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    _, weld = np.unique(np.round(v / (scale * 1e-6)).astype(np.int64), axis=0, return_inverse=True)
+    rep = np.zeros(weld.max() + 1, dtype=np.int64)
+    rep[weld] = np.arange(len(v))  # one original vertex per welded position
+    fw = weld.reshape(-1)[f]
+    keep = (fw[:, 0] != fw[:, 1]) & (fw[:, 1] != fw[:, 2]) & (fw[:, 2] != fw[:, 0])
+    face_ids = np.nonzero(keep)[0]
+    ends = np.concatenate([fw[keep][:, [0, 1]], fw[keep][:, [1, 2]], fw[keep][:, [2, 0]]])
+    third_of = np.concatenate([fw[keep][:, 2], fw[keep][:, 0], fw[keep][:, 1]])
+    owner = np.tile(face_ids, 3)
+    ends.sort(axis=1)
+    key, inv, count = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    first = np.searchsorted(inv[order], np.arange(len(key)))
+    f1 = owner[order[first]]
+    f2 = np.where(count >= 2, owner[order[np.minimum(first + 1, len(order) - 1)]], f1)
+    return rep[key], rep[third_of[order[first]]], np.stack([f1, f2], 1), count != 2
+
+
 class DiffRenderer:
     """Silhouettes and camera-frame normal maps of one object at B poses, differentiable in the pose.
 
@@ -174,7 +156,9 @@ class DiffRenderer:
         faces: (F, 3) triangle vertex indices.
         vertex_normals: (V, 3) model vertex normals (the PLY's, as the dataset's normal maps use);
             None: area-weighted normals of the faces.
-        spp: samples per pixel of the mask (its noise); ``spp_grad`` those of its gradient (default spp).
+        spp: coverage rays per pixel of the mask (its noise).
+        spp_grad: silhouette-edge samples of the mask's gradient, spp_grad * (H + W) per crop (default
+            spp): a contour half as long as the crop's perimeter gets 2 spp_grad samples per pixel.
         device: "cpu" (``llvm_ad_rgb``) or a CUDA device (``cuda_ad_rgb``); the tensors given to
             ``render`` must live there.
 
@@ -200,7 +184,7 @@ class DiffRenderer:
             raise ValueError(f"vertices_mm: expected finite (V, 3) with V >= 3, got shape {v.shape}")
         if f.ndim != 2 or f.shape[1] != 3 or len(f) < 1 or f.min() < 0 or f.max() >= len(v):
             raise ValueError(f"faces: expected (F, 3) indices into {len(v)} vertices, got shape {f.shape}")
-        n = _vertex_normals(v, f) if vertex_normals is None else np.asarray(vertex_normals, np.float64)
+        n = _area_weighted_normals(v, f) if vertex_normals is None else np.asarray(vertex_normals, float)
         if n.shape != v.shape or not np.all(np.isfinite(n)):
             raise ValueError(f"vertex_normals: expected finite {v.shape}, got shape {n.shape}")
         if int(spp) < 1 or (spp_grad is not None and int(spp_grad) < 1):
@@ -208,65 +192,145 @@ class DiffRenderer:
         self.device = torch.device(device)
         self.variant = VARIANT_CUDA if self.device.type == "cuda" else VARIANT_CPU
         self.spp, self.spp_grad = int(spp), int(spp_grad or spp)
-        self._faces = f.astype(np.uint32)
-        self._v_obj = torch.tensor(v, dtype=torch.float32, device=self.device)
-        self._n_obj = torch.tensor(n, dtype=torch.float32, device=self.device)
-        self._scenes: dict[tuple[int, int], list[_CropScene]] = {}
-        self._rays: dict[tuple[int, int], object] = {}
-        self._generation = 0  # render() calls so far: a backward checks its scenes were not reused
         self._calls = 0
-        self._mi = self._activate()
+        self._mi, self._scene, self._mesh = static_scene(v, f, n, self.variant)
+        ends, third, adj, always = silhouette_edges(v, f)
+        as_t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt, device=self.device)  # noqa: E731
+        self._v = as_t(v)  # (V, 3) mm
+        self._edge_ends = as_t(np.column_stack([ends, third]), torch.long)  # (E, 3): a, b, inner side
+        self._edge_faces = as_t(adj, torch.long)  # (E, 2)
+        self._edge_always = as_t(always, torch.bool)  # (E,)
+        self._face_p0 = as_t(v[f[:, 0]])  # (F, 3): a point of each face plane
+        self._face_n = as_t(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]))  # (F, 3)
         self._wrapped = None
 
-    # -- Mitsuba side -------------------------------------------------------------------------
-    def _activate(self):
-        return activate_variant(self.variant)
+    # -- Dr.Jit side (wrapped) --------------------------------------------------------------------
+    def _trace_dr(self, R, t, K, K_inv, seeds, hw, spp, edge_crop, edge_p, edge_n):
+        """The ray casts and the attached geometry of a batch of B crops of hw = (H, W) pixels.
 
-    def _slots(self, batch: int, hw: tuple[int, int]) -> list[_CropScene]:
-        pool = self._scenes.setdefault(hw, [])
-        if len(pool) < batch:  # new slots only: render() calls this every time
-            normals = self._n_obj.cpu().numpy().astype(np.float32)
-            while len(pool) < batch:
-                pool.append(_CropScene(self._mi, len(self._v_obj), self._faces, normals, *hw))
-        return pool[:batch]
-
-    def _pixel_rays(self, hw: tuple[int, int]):
-        """Canonical rays through the pixel centres (row-major), cached per image size."""
-        if hw not in self._rays:
-            mi = self._mi
-            H, W = hw
-            K0 = canonical_intrinsics(H, W)
-            v, u = np.divmod(np.arange(H * W), W)
-            d = np.stack([(u - K0[0, 2]) / K0[0, 0], (v - K0[1, 2]) / K0[1, 1], np.ones(H * W)])
-            d = (d / np.linalg.norm(d, axis=0)).astype(np.float32)
-            self._rays[hw] = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0), mi.Vector3f(*d))
-        return self._rays[hw]
-
-    def _render_dr(self, verts, normals, hw, seeds, spp, spp_grad):
-        """Dr.Jit side (wrapped): per crop, vertex buffers -> coverage (H, W), normals (H, W, 3), hit."""
+        R (B, 3, 3) and t (B, 3) carry the gradient; K, K_inv (B, 3, 3); seeds (B,) of the coverage rays;
+        edge samples: edge_crop (S,) their crop, edge_p (S, 3) object-frame points (mm), edge_n (S, 2)
+        outward image normals.
+        -> centre hit (B H W,), normals_cam (B H W, 3), coverage (B H W,), edge image points (S, 2),
+        edge probe hit (S,)."""
         import drjit as dr
 
         mi = self._mi
         H, W = hw
-        rays = self._pixel_rays(hw)
-        masks, nmaps, hits = [], [], []
-        for slot, v_i, n_i, seed in zip(self._slots(len(verts), hw), verts, normals, seeds, strict=True):
-            slot.params[slot.key_positions] = v_i.array
-            slot.params[slot.key_normals] = n_i.array
-            slot.params.update()
-            img = mi.render(
-                slot.scene, slot.params, spp=spp, spp_grad=spp_grad, seed=seed, seed_grad=seed ^ 0x5BD1E995
-            )
-            masks.append(1.0 - img[:, :, 0])
-            si = slot.scene.ray_intersect(rays, ray_flags=mi.RayFlags.All, coherent=True)
-            hit = si.is_valid()
-            n = facing_normals(si, rays.d)
-            n = dr.select(hit, n, 0.0)
-            nmaps.append(mi.TensorXf(dr.ravel(n), shape=(H, W, 3)))
-            hits.append(mi.TensorXf(dr.select(hit, 1.0, 0.0), shape=(H, W)))
-        return masks, nmaps, hits
+        B = dr.width(t.array) // 3
 
-    # -- torch side ---------------------------------------------------------------------------
+        def entries(tensor, crop, ks, n=9):  # entries ks of each element's crop (attached gathers)
+            return [dr.gather(mi.Float, tensor.array, crop * n + k) for k in ks]
+
+        def rays(crop, u, v):  # pixel (u, v) of each crop -> object-frame ray: o = -R^T t, d = R^T K^-1 uv1
+            a, b, c, d, e = entries(K_inv, crop, (0, 1, 2, 4, 5))
+            Rg = entries(R, crop, range(9))
+            o = -mi.Vector3f(*_mat_t_vec(Rg, entries(t, crop, range(3), 3)))
+            return Rg, o, mi.Vector3f(*_mat_t_vec(Rg, (a * u + b * v + c, d * v + e, 1.0)))
+
+        def pixel_rays(n_per_pixel):  # every pixel of every crop, n_per_pixel rays each
+            i = dr.arange(mi.UInt32, B * H * W * n_per_pixel)
+            crop, pix = i // (H * W * n_per_pixel), (i // n_per_pixel) % (H * W)
+            return i, crop, mi.Float(pix % W), mi.Float(pix // W)
+
+        # pixel centres: the hit triangle, then its intersection again with the pose attached
+        _, crop, u, v = pixel_rays(1)
+        Rg, o, d = rays(crop, u, v)
+        pi = self._scene.ray_intersect_preliminary(mi.Ray3f(dr.detach(o), dr.detach(d)))
+        hit = pi.is_valid()
+        fi = self._mesh.face_indices(pi.prim_index, hit)
+        p0, p1, p2 = (self._mesh.vertex_position(fi[k], hit) for k in range(3))
+        n0, n1, n2 = (self._mesh.vertex_normal(fi[k], hit) for k in range(3))
+        e1, e2 = p1 - p0, p2 - p0
+        pv = dr.cross(d, e2)
+        inv_det = dr.rcp(dr.dot(e1, pv))
+        tv = o - p0
+        b1 = dr.dot(tv, pv) * inv_det
+        b2 = dr.dot(d, dr.cross(tv, e1)) * inv_det
+        n_obj = facing_normals(dr.cross(e1, e2), dr.normalize(n0 * (1 - b1 - b2) + n1 * b1 + n2 * b2), d)
+        n_cam = dr.select(hit, mi.Vector3f(*_mat_vec(Rg, n_obj)), 0.0)
+
+        as_f = lambda m: dr.select(m, mi.Float(1.0), mi.Float(0.0))  # noqa: E731
+        # coverage: spp jittered rays per pixel (box filter), seeded per crop
+        i, crop, u, v = pixel_rays(spp)
+        seed = dr.gather(mi.UInt64, mi.UInt64(seeds.array), crop)
+        rng = mi.PCG32(dr.width(i), initstate=seed, initseq=mi.UInt64(i))
+        _, o, d = rays(crop, u + rng.next_float32() - 0.5, v + rng.next_float32() - 0.5)
+        coverage = dr.block_sum(as_f(self._scene.ray_test(mi.Ray3f(dr.detach(o), dr.detach(d)))), spp) / spp
+
+        # edge samples: x = pi(K (R p + t)) with the pose attached; the probe EDGE_EPS_PX outside x
+        # misses where the edge is the visible silhouette, and hits where something nearer or behind
+        # covers both sides (the coverage does not change)
+        ecrop = mi.UInt32(edge_crop.array)
+        Rg, tg = entries(R, ecrop, range(9)), entries(t, ecrop, range(3), 3)
+        p = dr.unravel(mi.Vector3f, edge_p.array)
+        xc = [r + t_i for r, t_i in zip(_mat_vec(Rg, p), tg, strict=True)]
+        fx, sk, cx, fy, cy = entries(K, ecrop, (0, 1, 2, 4, 5))
+        iz = dr.rcp(xc[2])
+        eu, ev = (fx * xc[0] + sk * xc[1]) * iz + cx, fy * xc[1] * iz + cy
+        n = dr.unravel(mi.Vector2f, edge_n.array)
+        _, o, d = rays(ecrop, dr.detach(eu) + EDGE_EPS_PX * n.x, dr.detach(ev) + EDGE_EPS_PX * n.y)
+        out = (
+            as_f(hit),
+            mi.TensorXf(dr.ravel(n_cam), shape=(dr.width(n_cam), 3)),
+            coverage,
+            mi.TensorXf(dr.ravel(mi.Vector2f(eu, ev)), shape=(dr.width(eu), 2)),
+            as_f(self._scene.ray_test(mi.Ray3f(dr.detach(o), dr.detach(d)))),
+        )
+        dr.eval(*out)  # one launch for every output, not one per conversion to torch
+        return out
+
+    # -- torch side -------------------------------------------------------------------------------
+    def _edge_samples(self, R, t, K, hw, n_per_crop, gens):
+        """Silhouette-edge samples of each crop (no gradient): object-frame points, the edge's outward
+        image normal (away from its faces), the contour length each stands for (px) and the pixel it
+        falls in (-1: none).
+
+        Shape: R (B, 3, 3), t (B, 3), K (B, 3, 3) -> p_obj (B, S, 3), n_out (B, S, 2), length (B, 1),
+        pixel (B, S) long.
+        """
+        H, W = hw
+        B, dev, S = R.shape[0], R.device, n_per_crop
+        c_obj = -(R.transpose(1, 2) @ t[..., None])[..., 0]  # (B, 3) camera centre in the object frame
+        facing = ((self._face_p0[None] - c_obj[:, None]) * self._face_n[None]).sum(-1) < 0  # (B, F)
+        flip = facing[:, self._edge_faces[:, 0]] != facing[:, self._edge_faces[:, 1]]
+        # contour generators and open edges, flattened over the batch: a few % of the edges
+        b, e = (self._edge_always[None] | flip).nonzero(as_tuple=True)
+        p_cam = self._v[None] @ R.transpose(1, 2) + t[:, None]  # (B, V, 3)
+        z = p_cam[..., 2]
+        x_v = (p_cam @ K.transpose(1, 2))[..., :2] / z.clamp_min(NEAR_MM)[..., None]  # (B, V, 2)
+        lo, hi = x_v.new_tensor([-0.5, -0.5]), x_v.new_tensor([W - 0.5, H - 0.5])
+        ia, ib, ic = self._edge_ends[e].unbind(-1)
+        xa, xb = x_v[b, ia], x_v[b, ib]  # (C, 2)
+        dx = xb - xa
+        off_crop = ((xa < lo) & (xb < lo)).any(-1) | ((xa > hi) & (xb > hi)).any(-1)
+        ok = (z[b, ia] > NEAR_MM) & (z[b, ib] > NEAR_MM) & ~off_crop
+        length = torch.hypot(dx[:, 0], dx[:, 1]) * ok
+        n_out = torch.stack([dx[:, 1], -dx[:, 0]], -1) / length.clamp_min(1e-12)[:, None]
+        n_out = torch.where(((x_v[b, ic] - xa) * n_out).sum(-1, keepdim=True) > 0, -n_out, n_out)
+        # stratified samples by length, crop by crop along one cumulative sum
+        per_crop = torch.zeros(B, dtype=length.dtype, device=dev).index_add_(0, b, length)  # (B,)
+        cdf = torch.cat([length.new_zeros(1), length.cumsum(0)])  # (C + 1,)
+        start = torch.cat([per_crop.new_zeros(1), per_crop.cumsum(0)[:-1]])
+        jitter = torch.stack([torch.rand(S, generator=g) for g in gens]).to(dev)
+        u = (torch.arange(S, device=dev, dtype=R.dtype) + jitter) / S  # (B, S) stratified in [0, 1)
+        target = start[:, None] + u * per_crop[:, None]
+        k = (torch.searchsorted(cdf, target.reshape(-1), right=True) - 1).clamp(0, max(len(e) - 1, 0))
+        if len(e) == 0:  # nothing to sample anywhere: one zero-length dummy edge
+            b, ia, ib = b.new_full((1,), -1), ia.new_zeros(1), ib.new_zeros(1)
+            length, cdf, n_out = length.new_zeros(1), cdf.new_zeros(2), n_out.new_zeros(1, 2)
+        lk = length[k]
+        s = ((target.reshape(-1) - cdf[k]) / lk.clamp_min(1e-12)).clamp(0, 1)[:, None]
+        pa, pb = self._v[ia[k]], self._v[ib[k]]
+        p_obj = (pa + s * (pb - pa)).reshape(B, S, 3)
+        pc = (p_obj @ R.transpose(1, 2) + t[:, None]) @ K.transpose(1, 2)
+        x_px = pc[..., :2] / pc[..., 2:]
+        col, row = torch.round(x_px[..., 0]).long(), torch.round(x_px[..., 1]).long()
+        own = b[k].reshape(B, S) == torch.arange(B, device=dev)[:, None]  # False for an empty crop's samples
+        inside = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (lk.reshape(B, S) > 0) & own
+        pixel = torch.where(inside, torch.arange(B, device=dev)[:, None] * (H * W) + row * W + col, -1)
+        return p_obj, n_out[k].reshape(B, S, 2), (per_crop / S)[:, None], pixel
+
     def render(
         self,
         R_cam_obj: torch.Tensor,
@@ -286,8 +350,9 @@ class DiffRenderer:
             K_crop: each crop's intrinsics in its own pixels (``training.crops.crop_intrinsics``);
                 last row (0, 0, 1), fx, fy > 0.
             out_hw: (H, W) of the crops.
-            seed: MC seed of the mask (crop i uses a seed derived from (seed, i)); None: a new one per
-                call. The same seed gives the same samples (finite differences need it).
+            seed: MC seed of the coverage rays and edge samples (crop i uses a seed derived from
+                (seed, i)); None: a new one per call. The same seed gives the same samples (finite
+                differences need it).
             spp, spp_grad: override the renderer's sample counts for this call.
 
         Returns:
@@ -306,8 +371,9 @@ class DiffRenderer:
                 f"expected R_cam_obj (B, 3, 3), t_cam_obj_mm (B, 3), K_crop (B, 3, 3) with B >= 1; got "
                 f"{tuple(R_cam_obj.shape)}, {tuple(t_cam_obj_mm.shape)}, {tuple(K_crop.shape)}"
             )
-        Kc = K_crop.detach().to(device=self.device, dtype=torch.float64)
-        last_row = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=self.device)
+        dev = self.device
+        Kc = K_crop.detach().to(device=dev, dtype=torch.float64)
+        last_row = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=dev)
         if not torch.allclose(Kc[:, 2], last_row.expand(B, 3)) or bool((Kc[:, 0, 0] <= 0).any()):
             raise ValueError("K_crop: expected last row (0, 0, 1) and fx, fy > 0")
         if bool((Kc[:, 1, 1] <= 0).any()) or bool((Kc[:, 1, 0] != 0).any()):
@@ -316,37 +382,42 @@ class DiffRenderer:
         import drjit as dr
 
         if self._wrapped is None:
-            self._wrapped = dr.wrap(source="torch", target="drjit")(self._render_dr)
-        K0_inv = torch.linalg.inv(torch.as_tensor(canonical_intrinsics(H, W), device=self.device))
-        M = (K0_inv @ Kc).to(torch.float32)  # (B, 3, 3): K_crop rays -> canonical rays, z kept
-        R = R_cam_obj.to(device=self.device, dtype=torch.float32)
-        t = t_cam_obj_mm.to(device=self.device, dtype=torch.float32)
-        p_cam = self._v_obj @ R.transpose(-1, -2) + t[:, None, :]  # (B, V, 3)
-        p_canon = p_cam @ M.transpose(-1, -2)
-        n_cam = self._n_obj @ R.transpose(-1, -2)
+            self._wrapped = dr.wrap(source="torch", target="drjit")(self._trace_dr)
         if seed is None:
             seed = self._calls
         self._calls += 1
-        seeds = [(int(seed) * 1_000_003 + i) % 2**32 for i in range(B)]
+        seeds = [(int(seed) * 1_000_003 + i) % 2**63 for i in range(B)]
+        gens = [torch.Generator().manual_seed(s) for s in seeds]
         spp_i, spp_g = int(spp or self.spp), int(spp_grad or spp or self.spp_grad)
-        masks, nmaps, hits = self._wrapped(
-            [p for p in p_canon.contiguous()], [n for n in n_cam.contiguous()], (H, W), seeds, spp_i, spp_g
+        R = R_cam_obj.to(device=dev, dtype=torch.float32)
+        t = t_cam_obj_mm.to(device=dev, dtype=torch.float32)
+        K, K_inv = Kc.float(), torch.linalg.inv(Kc).float()
+        with torch.no_grad():
+            p_obj, n_out, seg_px, pixel = self._edge_samples(
+                R.detach(), t.detach(), K, (H, W), spp_g * (H + W), gens
+            )
+        S = p_obj.shape[1]
+        centre_hit, normals, coverage, x_edge, probe_hit = self._wrapped(
+            R,
+            t,
+            K,
+            K_inv,
+            torch.tensor(seeds, dtype=torch.int64, device=dev),
+            (H, W),
+            spp_i,
+            torch.arange(B, device=dev, dtype=torch.int32).repeat_interleave(S),
+            p_obj.reshape(-1, 3).contiguous(),
+            n_out.reshape(-1, 2).contiguous(),
         )
-        self._generation += 1
-        generation = self._generation
-
-        def check():
-            if self._generation != generation:
-                raise RuntimeError(
-                    "DiffRenderer: backward through a render() call whose scenes were re-rendered since; "
-                    "call backward before the next render() (or use a second DiffRenderer)"
-                )
-            self._activate()
-
-        mask, normals = torch.stack(masks), torch.stack(nmaps)
-        if mask.requires_grad or normals.requires_grad:
-            mask, normals = _BackwardGuard.apply(check, mask, normals)
-        hit = torch.stack(hits).detach() > 0.5
+        weight = (1.0 - probe_hit.reshape(B, S)) * seg_px  # (B, S): 0 where the edge is not the silhouette
+        x_edge = x_edge.reshape(B, S, 2)
+        boundary = weight * ((x_edge - x_edge.detach()) * n_out).sum(-1)  # value 0, gradient not
+        keep = (pixel >= 0) & (weight != 0)
+        mask = coverage.detach().index_add(0, pixel[keep], boundary[keep]).reshape(B, H, W)
+        hit = centre_hit.reshape(B, H, W).detach() > 0.5
         miss = (~hit).to(torch.float32)[:, None]
         interior = hit & (torch.nn.functional.max_pool2d(miss, 3, stride=1, padding=1)[:, 0] == 0)
-        return CropRender(mask, normals, hit, interior)
+        return CropRender(mask, normals.reshape(B, H, W, 3), hit, interior)
+
+    def _activate(self):
+        return activate_variant(self.variant)

@@ -100,19 +100,6 @@ def view_rotations(n_views: int, n_inplane: int) -> np.ndarray:
     return np.stack(out)
 
 
-def _mitsuba_scene(vertices_mm: np.ndarray, faces: np.ndarray, vertex_normals: np.ndarray):
-    from .diffrender import VARIANT_CPU, activate_variant, positions_key
-
-    mi = activate_variant(VARIANT_CPU)
-    mesh = mi.Mesh("object", len(vertices_mm), len(faces), has_vertex_normals=True)
-    p = mi.traverse(mesh)
-    p[positions_key(p, "")] = mi.Float(np.asarray(vertices_mm, np.float32).ravel())
-    p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    p["vertex_normals"] = mi.Float(np.asarray(vertex_normals, np.float32).ravel())
-    p.update()
-    return mi, mi.load_dict({"type": "scene", "object": mesh})
-
-
 def _cast(mi, scene, R: np.ndarray, z0: float, f: float, S: int, offset: np.ndarray | None):
     """Ray cast views R (B, 3, 3) with the principal point moved by offset (B, 2) px (None: centred).
     -> hit (B, S*S) bool, camera-frame normals (B, S*S, 3) float32."""
@@ -130,7 +117,7 @@ def _cast(mi, scene, R: np.ndarray, z0: float, f: float, S: int, offset: np.ndar
     d = d_obj.reshape(-1, 3).astype(np.float32)
     ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
     si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
-    n = facing_normals(si, ray.d)
+    n = facing_normals(si.n, si.sh_frame.n, ray.d)
     hit = np.asarray(si.is_valid()).reshape(B, S * S)
     n_obj = np.stack([np.asarray(n.x), np.asarray(n.y), np.asarray(n.z)], -1).reshape(B, S * S, 3)
     n_cam = np.einsum("bij,bpj->bpi", R, n_obj).astype(np.float32)
@@ -163,7 +150,9 @@ def render_bank(
     R = view_rotations(n_views, n_inplane)
     z0 = BANK_DEPTH_DIAMETERS * float(diameter_mm)
     f = BANK_FILL * size * z0 / float(diameter_mm)
-    mi, scene = _mitsuba_scene(np.asarray(vertices_mm), np.asarray(faces), np.asarray(vertex_normals))
+    from .diffrender import static_scene
+
+    mi, scene, _ = static_scene(np.asarray(vertices_mm), np.asarray(faces), np.asarray(vertex_normals))
     c = (size - 1) / 2
     v, u = np.divmod(np.arange(size * size, dtype=np.float64), size)
     mask = np.zeros((len(R), size * size), np.float32)

@@ -99,12 +99,13 @@ def _R(deg_xyz) -> np.ndarray:
 
 
 def test_sphere_silhouette_is_the_projected_disc():
-    """Coverage of a sphere (icosphere, 1280 faces) vs its exact per-pixel coverage (8 x 8 ray grid)."""
+    """Coverage of a sphere (icosphere, 1280 faces) vs its exact per-pixel coverage (32 x 32 ray grid:
+    an 8 x 8 grid misses slivers of the disc that jittered samples find)."""
     r_mm, c = 40.0, np.array(T0_MM)
     v, f, n = _sphere(r_mm)
     out = DiffRenderer(v, f, n, spp=64).render(*_batch(np.eye(3), c, K_CROP), HW, seed=3)
     mask = out.mask[0].detach().numpy()
-    hit, _ = _sphere_hit(_pixel_rays(K_CROP, HW, 8), c, r_mm)
+    hit, _ = _sphere_hit(_pixel_rays(K_CROP, HW, 32), c, r_mm)
     coverage = hit.mean(-1)
     assert 0.05 < coverage.mean() < 0.6  # the disc lies inside the crop, off its centre
     assert abs(mask.sum() / coverage.sum() - 1) < 0.01  # polygon of 1280 faces: ~0.3 % smaller
@@ -157,15 +158,29 @@ def _ad_fd(loss_of, n_params: int = 6):
     return ad, fd
 
 
+def _torus():
+    m = trimesh.creation.torus(30.0, 12.0, major_sections=48, minor_sections=24)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
 @pytest.mark.slow
-def test_mask_loss_gradient_matches_finite_differences():
-    v, f = _ellipsoid()
+@pytest.mark.parametrize(
+    "shape, R_deg",
+    [
+        ("ellipsoid", (20.0, -35.0, 50.0)),
+        # non-convex, tilted 60 deg: contour edges hidden behind the near side and a hole whose rim
+        # lies in front of the far side, which the edge probes must tell from the outer silhouette
+        ("torus", (60.0, 20.0, 10.0)),
+    ],
+)
+def test_mask_loss_gradient_matches_finite_differences(shape, R_deg):
+    v, f = _ellipsoid() if shape == "ellipsoid" else _torus()
     r = DiffRenderer(v, f, spp=512, spp_grad=2048)
-    R0, t0 = torch.as_tensor(R_BASE), torch.tensor(T0_MM, dtype=torch.float64)
+    R0, t0 = torch.as_tensor(_R(R_deg)), torch.tensor(T0_MM, dtype=torch.float64)
     K = torch.as_tensor(K_CROP)[None]
     # L1 against a binary mask (a pseudo label) of another pose: linear in the coverage, so the
     # finite differences see no sub-pixel kinks (a squared loss of the coverage has them)
-    R_t, t_t = torch.as_tensor(R_BASE @ _R([10.0, -8.0, 12.0])), t0 + torch.tensor([6.0, -5.0, 25.0])
+    R_t, t_t = R0 @ torch.as_tensor(_R([10.0, -8.0, 12.0])), t0 + torch.tensor([6.0, -5.0, 25.0])
     target = (r.render(R_t[None], t_t[None], K, HW, seed=1).mask.detach() > 0.5).float()
 
     def loss_of(x):
@@ -249,24 +264,33 @@ def test_one_gradient_step_reduces_the_mask_loss():
     assert x.grad is not None and torch.all(torch.isfinite(x.grad)) and x.grad.abs().sum() > 0
     g = x.grad * torch.tensor(STEPS, dtype=x.dtype)  # precondition: rotation and translation steps
     with torch.no_grad():
-        x_new = x - 4.0 * g / g.norm() * torch.tensor(STEPS, dtype=x.dtype)
+        # 2 preconditioned steps (~4 mm): the L1 gradient does not shrink near the optimum, so a much
+        # longer step overshoots the 3 mm offset in t_x
+        x_new = x - 2.0 * g / g.norm() * torch.tensor(STEPS, dtype=x.dtype)
         assert float(loss_at(x_new, 5)) < 0.9 * float(loss_at(x.detach(), 5))
 
 
-def test_backward_survives_another_variant_and_refuses_stale_scenes():
+def test_backward_survives_another_variant_and_an_interleaved_render():
+    """A backward needs no Mitsuba state: it works after a variant switch, and through an earlier
+    render() call it returns that call's gradient (the same as backpropagating it at once)."""
     v, f, n = _sphere(30.0, 2)
     mi.set_variant("llvm_ad_spectral_polarized")  # what datagen leaves behind
     r = DiffRenderer(v, f, n, spp=4)
     assert mi.variant() == r.variant
+    K = torch.as_tensor(K_CROP)[None]
+
+    def grad_of(out, t):
+        (out.mask.sum() + out.normals_cam[..., 2].sum()).backward()
+        g, t.grad = t.grad.clone(), None
+        return g
+
     t = torch.tensor([T0_MM], requires_grad=True)
-    out = r.render(torch.eye(3)[None], t, torch.as_tensor(K_CROP)[None], HW)
+    g_now = grad_of(r.render(torch.eye(3)[None], t, K, HW, seed=2), t)
+    assert torch.all(torch.isfinite(g_now)) and g_now.abs().sum() > 0
+    first = r.render(torch.eye(3)[None], t, K, HW, seed=2)
     mi.set_variant("llvm_ad_spectral_polarized")  # switched between forward and backward
-    out.mask.sum().backward()
-    assert mi.variant() == r.variant and torch.all(torch.isfinite(t.grad)) and t.grad.abs().sum() > 0
-    first = r.render(torch.eye(3)[None], t, torch.as_tensor(K_CROP)[None], HW)
-    r.render(torch.eye(3)[None], t.detach(), torch.as_tensor(K_CROP)[None], HW)
-    with pytest.raises(RuntimeError, match="re-rendered"):
-        first.mask.sum().backward()
+    r.render(torch.eye(3)[None], t.detach() + 5.0, K, HW, seed=3)  # another pose in between
+    assert torch.allclose(grad_of(first, t), g_now, rtol=1e-5, atol=1e-6)
 
 
 def test_physics_loss_is_zero_for_the_model_it_inverts():
