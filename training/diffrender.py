@@ -15,10 +15,11 @@ How it works (docs/diffrender.md has the derivation and the measurements):
 * Silhouette: the coverage of each pixel (box filter) is a Monte Carlo estimate from ``spp`` jittered
   rays. Its derivative is an integral over the silhouette's boundary (Li et al. 2018, "Differentiable
   Monte Carlo ray tracing through edge sampling"): the mesh edges whose two faces turn opposite ways to
-  the camera (and open edges) are sampled by projected length, a sample is kept where the rays just
-  inside and just outside the edge disagree (so occluded and interior edges drop out), and its image
-  point x(pose), projected in Dr.Jit with the pose attached, adds n . (x - detach(x)) * length to its
-  pixel's coverage: zero in value, the boundary term in gradient.
+  the camera (and open edges) are sampled by projected length; a sample counts where a probe ray just
+  outside the edge misses (so edges hidden behind, or lying in front of, other surfaces drop out),
+  and its image point x(pose), projected in Dr.Jit with the pose attached, adds
+  n_out . (x - detach(x)) * length to its pixel's coverage: zero in value, the boundary term in
+  gradient.
 * torch <-> Dr.Jit through ``drjit.wrap(source="torch", target="drjit")``: the pose enters Dr.Jit with
   its gradient and the normals and edge points come back with theirs. A backward needs no Mitsuba
   state, so it is right for any earlier ``render`` call and under any active variant.

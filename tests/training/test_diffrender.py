@@ -163,6 +163,24 @@ def _torus():
     return np.asarray(m.vertices), np.asarray(m.faces)
 
 
+def _open_rectangle():
+    """A 60 x 40 mm rectangle of two halves whose seam vertices are duplicated: an open mesh."""
+    v = [
+        [-30, -20, 0],
+        [30, -20, 0],
+        [30, 20, 0],
+        [-30, 20, 0],
+        [0, -20, 0],
+        [0, 20, 0],
+        [0, -20, 0],
+        [0, 20, 0],
+    ]
+    return np.array(v, dtype=float), np.array([[0, 4, 5], [0, 5, 3], [6, 1, 2], [6, 2, 7]])
+
+
+SHAPES = {"ellipsoid": _ellipsoid, "torus": _torus, "rectangle": _open_rectangle}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "shape, R_deg",
@@ -171,10 +189,13 @@ def _torus():
         # non-convex, tilted 60 deg: contour edges hidden behind the near side and a hole whose rim
         # lies in front of the far side, which the edge probes must tell from the outer silhouette
         ("torus", (60.0, 20.0, 10.0)),
+        # open edges (always silhouette candidates) seen from either side; the split seam is welded
+        ("rectangle", (30.0, -20.0, 15.0)),
+        ("rectangle", (150.0, 10.0, 0.0)),
     ],
 )
 def test_mask_loss_gradient_matches_finite_differences(shape, R_deg):
-    v, f = _ellipsoid() if shape == "ellipsoid" else _torus()
+    v, f = SHAPES[shape]()
     r = DiffRenderer(v, f, spp=512, spp_grad=2048)
     R0, t0 = torch.as_tensor(_R(R_deg)), torch.tensor(T0_MM, dtype=torch.float64)
     K = torch.as_tensor(K_CROP)[None]
@@ -304,6 +325,17 @@ def test_physics_loss_is_zero_for_the_model_it_inverts():
     assert float(physics_loss(rho, out.normals_cam, K, 1.5, out.interior)) < 1e-7
     assert float(physics_loss(rho + 0.05, out.normals_cam, K, 1.5, out.interior)) > 0.01
     assert float(physics_loss(rho, out.normals_cam, K, 1.5, torch.zeros_like(out.interior))) == 0
+
+
+def test_an_object_out_of_view_renders_nothing_and_has_zero_gradient():
+    v, f, n = _sphere(30.0, 1)
+    t = torch.tensor([[0.0, 0.0, -400.0], [900.0, 0.0, 400.0]], requires_grad=True)  # behind, beside
+    out = DiffRenderer(v, f, n).render(
+        torch.eye(3).expand(2, 3, 3), t, torch.as_tensor(K_CROP).expand(2, 3, 3), HW
+    )
+    (out.mask.sum() + out.normals_cam.sum()).backward()
+    assert float(out.mask.detach().abs().sum()) == 0 and not out.hit.any()
+    assert torch.equal(t.grad, torch.zeros_like(t))
 
 
 def test_rejects_bad_inputs():
