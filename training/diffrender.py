@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 __all__ = ["DiffRenderer", "CropRender", "VARIANT_CPU", "VARIANT_CUDA", "facing_normals"]
-__all__ += ["activate_variant", "positions_key", "static_scene", "silhouette_edges"]
+__all__ += ["activate_variant", "positions_key", "static_scene", "cast_rays", "silhouette_edges"]
 
 VARIANT_CPU = "llvm_ad_rgb"
 VARIANT_CUDA = "cuda_ad_rgb"
@@ -120,6 +120,24 @@ def static_scene(vertices_mm: np.ndarray, faces: np.ndarray, normals: np.ndarray
     p["vertex_normals"] = mi.Float(np.asarray(normals, np.float32).ravel())
     p.update()
     return mi, mi.load_dict({"type": "scene", "object": mesh}), mesh
+
+
+def cast_rays(scene, o_obj: np.ndarray, d_obj: np.ndarray, variant: str = VARIANT_CPU):
+    """Ray cast a ``static_scene`` (no gradient), for callers that need hits and normals only.
+
+    o_obj, d_obj: (N, 3) ray origins (mm) and unit directions in the object frame; variant: the one
+    the scene was built in.
+    -> hit (N,) bool, object-frame normals (N, 3) float32 facing the ray (``facing_normals``), 0 on misses.
+    """
+    mi = activate_variant(variant)
+    o, d = np.asarray(o_obj, np.float32), np.asarray(d_obj, np.float32)
+    ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
+    si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
+    n = facing_normals(si.n, si.sh_frame.n, ray.d)
+    hit = np.asarray(si.is_valid()).astype(bool)
+    n_obj = np.stack([np.asarray(n.x), np.asarray(n.y), np.asarray(n.z)], -1).astype(np.float32)
+    n_obj[~hit] = 0.0
+    return hit, n_obj
 
 
 def silhouette_edges(v: np.ndarray, f: np.ndarray):

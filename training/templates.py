@@ -100,10 +100,10 @@ def view_rotations(n_views: int, n_inplane: int) -> np.ndarray:
     return np.stack(out)
 
 
-def _cast(mi, scene, R: np.ndarray, z0: float, f: float, S: int, offset: np.ndarray | None):
+def _cast(scene, R: np.ndarray, z0: float, f: float, S: int, offset: np.ndarray | None):
     """Ray cast views R (B, 3, 3) with the principal point moved by offset (B, 2) px (None: centred).
     -> hit (B, S*S) bool, camera-frame normals (B, S*S, 3) float32."""
-    from .diffrender import facing_normals
+    from .diffrender import cast_rays
 
     B, c = len(R), (S - 1) / 2
     v, u = np.divmod(np.arange(S * S, dtype=np.float64), S)
@@ -113,16 +113,10 @@ def _cast(mi, scene, R: np.ndarray, z0: float, f: float, S: int, offset: np.ndar
     )
     d_obj = np.einsum("bji,bpj->bpi", R, d_cam / np.linalg.norm(d_cam, axis=-1, keepdims=True))
     o_obj = -R[:, 2, :] * z0  # camera centre in the object frame: -R^T (0, 0, z0)
-    o = np.repeat(o_obj[:, None], S * S, 1).reshape(-1, 3).astype(np.float32)
-    d = d_obj.reshape(-1, 3).astype(np.float32)
-    ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
-    si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
-    n = facing_normals(si.n, si.sh_frame.n, ray.d)
-    hit = np.asarray(si.is_valid()).reshape(B, S * S)
-    n_obj = np.stack([np.asarray(n.x), np.asarray(n.y), np.asarray(n.z)], -1).reshape(B, S * S, 3)
-    n_cam = np.einsum("bij,bpj->bpi", R, n_obj).astype(np.float32)
-    n_cam[~hit] = 0.0
-    return hit, n_cam
+    o_obj = np.repeat(o_obj[:, None], S * S, 1).reshape(-1, 3)
+    hit, n_obj = cast_rays(scene, o_obj, d_obj.reshape(-1, 3))
+    n_cam = np.einsum("bij,bpj->bpi", R, n_obj.reshape(B, S * S, 3)).astype(np.float32)
+    return hit.reshape(B, S * S), n_cam
 
 
 def render_bank(
@@ -152,7 +146,7 @@ def render_bank(
     f = BANK_FILL * size * z0 / float(diameter_mm)
     from .diffrender import static_scene
 
-    mi, scene, _ = static_scene(np.asarray(vertices_mm), np.asarray(faces), np.asarray(vertex_normals))
+    _, scene, _ = static_scene(np.asarray(vertices_mm), np.asarray(faces), np.asarray(vertex_normals))
     c = (size - 1) / 2
     v, u = np.divmod(np.arange(size * size, dtype=np.float64), size)
     mask = np.zeros((len(R), size * size), np.float32)
@@ -160,10 +154,10 @@ def render_bank(
     offset = np.zeros((len(R), 2))
     for s0 in range(0, len(R), chunk):
         Rc = R[s0 : s0 + chunk]
-        hit, _ = _cast(mi, scene, Rc, z0, f, size, None)
+        hit, _ = _cast(scene, Rc, z0, f, size, None)
         area = np.maximum(hit.sum(1), 1)
         off = np.stack([(hit * u).sum(1) / area - c, (hit * v).sum(1) / area - c], 1)
-        hit, n_cam = _cast(mi, scene, Rc, z0, f, size, off)
+        hit, n_cam = _cast(scene, Rc, z0, f, size, off)
         mask[s0 : s0 + len(Rc)] = hit
         normals[s0 : s0 + len(Rc)] = n_cam.reshape(len(Rc), -1)
         offset[s0 : s0 + len(Rc)] = off

@@ -21,7 +21,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 
 from polarimetry import inverse_model  # noqa: E402
-from training.diffrender import DiffRenderer  # noqa: E402
+from training.diffrender import DiffRenderer, cast_rays, static_scene  # noqa: E402
 from training.selfsup import physics_dop  # noqa: E402
 
 
@@ -128,6 +128,29 @@ def test_sphere_normals_are_radial_at_interior_pixels():
     assert ang.max() < 1.0 and ang.mean() < 0.3
     assert np.allclose(np.linalg.norm(got[inner], axis=-1), 1, atol=1e-5)
     assert np.all(got[~out.hit[0].numpy()] == 0)
+
+
+def test_cast_rays_hits_and_normals_match_the_sphere_in_closed_form():
+    """The non-differentiable cast (template banks): hits, radial normals facing the ray, and rays
+    from inside the sphere hit its back faces with the normal negated (inward, towards the ray)."""
+    r_mm = 30.0
+    v, f, n = _sphere(r_mm, 4)
+    _, scene, _ = static_scene(v, f, n)
+    rng = np.random.default_rng(0)
+    o = np.tile([0.0, 0.0, -100.0], (400, 1))
+    d = np.c_[rng.uniform(-0.4, 0.4, (400, 2)), np.ones(400)]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit, n_obj = cast_rays(scene, o, d)
+    hit_true, p = _sphere_hit(d, -o[0], r_mm)
+    near_rim = np.abs(np.linalg.norm(np.cross(d, -o[0]), axis=1) - r_mm) < 0.5  # the faceting
+    assert 50 < hit_true.sum() < 350 and np.all((hit == hit_true) | near_rim)
+    ok = hit & hit_true & ~near_rim
+    assert np.degrees(np.arccos(np.clip((n_obj[ok] * (p[ok] + o[ok]) / r_mm).sum(1), -1, 1))).max() < 1.0
+    assert np.all(n_obj[~hit] == 0)
+    d_in = rng.normal(size=(100, 3))
+    d_in /= np.linalg.norm(d_in, axis=1, keepdims=True)
+    hit_in, n_in = cast_rays(scene, np.zeros((100, 3)), d_in)  # from the centre: every ray hits
+    assert hit_in.all() and (n_in * d_in).sum(1).max() < -0.99  # -d: facing back along the ray
 
 
 # -- (b) gradients against central finite differences --------------------------------------------
