@@ -9,8 +9,8 @@ maps at the teacher's 16 x 16 output, with no training (``benchmarks/templates.p
 
 Bank (``render_bank``): allocentric views, i.e. the object origin on the optical axis at distance
 ``z0_mm`` = 8 diameters, rotations R_allo from ``view_rotations`` (view directions on a Fibonacci
-sphere x in-plane angles). Each view is ray cast in Mitsuba (``llvm_ad_rgb``, the variant of
-``training.diffrender``) at S x S pixels with focal ``f_px`` such that the diameter spans
+sphere x in-plane angles). Each view is ray cast (``training.diffrender.cast_rays``, Mitsuba's
+``llvm_ad_rgb``) at S x S pixels with focal ``f_px`` such that the diameter spans
 ``BANK_FILL`` x S pixels: hit mask and camera-frame normals, facing the camera as in the dataset's
 normal maps (docs/conventions.md, "Frames"). A second pass moves each view's principal point so that
 its mask centroid lands on the image centre (``offset_px``: centroid - centre in the first pass), so
