@@ -302,11 +302,11 @@ class DiffRenderer:
     # -- torch side -------------------------------------------------------------------------------
     def _edge_samples(self, R, t, K, hw, n_per_crop, gens):
         """Silhouette-edge samples of each crop (no gradient): object-frame points, the edge's outward
-        image normal (away from its faces), the contour length each stands for (px) and the pixel it
-        falls in (-1: none).
+        image normal (away from its faces), the contour length each stands for (px) and whether the
+        sample lies on one of the crop's own edges (False: a padding sample of a crop with none).
 
         Shape: R (B, 3, 3), t (B, 3), K (B, 3, 3) -> p_obj (B, S, 3), n_out (B, S, 2), length (B, 1),
-        pixel (B, S) long.
+        valid (B, S) bool.
         """
         H, W = hw
         B, dev, S = R.shape[0], R.device, n_per_crop
@@ -342,13 +342,8 @@ class DiffRenderer:
         s = ((target.reshape(-1) - cdf[k]) / lk.clamp_min(1e-12)).clamp(0, 1)[:, None]
         pa, pb = self._v[ia[k]], self._v[ib[k]]
         p_obj = (pa + s * (pb - pa)).reshape(B, S, 3)
-        pc = (p_obj @ R.transpose(1, 2) + t[:, None]) @ K.transpose(1, 2)
-        x_px = pc[..., :2] / pc[..., 2:]
-        col, row = torch.round(x_px[..., 0]).long(), torch.round(x_px[..., 1]).long()
         own = b[k].reshape(B, S) == torch.arange(B, device=dev)[:, None]  # False for an empty crop's samples
-        inside = (col >= 0) & (col < W) & (row >= 0) & (row < H) & (lk.reshape(B, S) > 0) & own
-        pixel = torch.where(inside, torch.arange(B, device=dev)[:, None] * (H * W) + row * W + col, -1)
-        return p_obj, n_out[k].reshape(B, S, 2), (per_crop / S)[:, None], pixel
+        return p_obj, n_out[k].reshape(B, S, 2), (per_crop / S)[:, None], (lk.reshape(B, S) > 0) & own
 
     def render(
         self,
@@ -412,7 +407,7 @@ class DiffRenderer:
         t = t_cam_obj_mm.to(device=dev, dtype=torch.float32)
         K, K_inv = Kc.float(), torch.linalg.inv(Kc).float()
         with torch.no_grad():
-            p_obj, n_out, seg_px, pixel = self._edge_samples(
+            p_obj, n_out, seg_px, valid = self._edge_samples(
                 R.detach(), t.detach(), K, (H, W), spp_g * (H + W), gens
             )
         S = p_obj.shape[1]
@@ -431,6 +426,9 @@ class DiffRenderer:
         weight = (1.0 - probe_hit.reshape(B, S)) * seg_px  # (B, S): 0 where the edge is not the silhouette
         x_edge = x_edge.reshape(B, S, 2)
         boundary = weight * ((x_edge - x_edge.detach()) * n_out).sum(-1)  # value 0, gradient not
+        col, row = torch.round(x_edge.detach()).long().unbind(-1)  # the pixel each sample falls in
+        inside = (col >= 0) & (col < W) & (row >= 0) & (row < H) & valid
+        pixel = torch.where(inside, torch.arange(B, device=dev)[:, None] * (H * W) + row * W + col, -1)
         keep = (pixel >= 0) & (weight != 0)
         mask = coverage.detach().index_add(0, pixel[keep], boundary[keep]).reshape(B, H, W)
         hit = centre_hit.reshape(B, H, W).detach() > 0.5
