@@ -63,21 +63,7 @@ def reference_forward_backward_s(name: str, images: torch.Tensor, repeats: int) 
         model.zero_grad(set_to_none=True)
         model(x).square().mean().backward()
 
-    return _median_time(step, repeats)[0]
-
-
-def _median_time(fn, repeats: int) -> tuple[float, float]:
-    """(median of ``repeats`` timed calls after two warm-up calls, time of the first call)."""
-    t0 = time.perf_counter()
-    fn()
-    first = time.perf_counter() - t0
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), first
+    return statistics.median(interleaved_times([step], repeats)[0])
 
 
 def interleaved_times(fns, repeats: int) -> list[list[float]]:

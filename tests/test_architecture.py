@@ -9,7 +9,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = {"polarimetry", "datagen", "training", "eval", "polar6d"}
 # package -> project packages it may import (module prefixes)
-EVERYONE = {"polar6d.errors"}
+EVERYONE = {"polar6d.errors", "polar6d.cache"}
 ALLOWED = {
     "polarimetry": EVERYONE,
     "datagen": EVERYONE | {"polarimetry", "datagen", "polar6d.cli"},
@@ -47,9 +47,10 @@ def test_no_upward_imports(package):
     assert not bad, "\n".join(bad)
 
 
-def test_errors_module_imports_nothing_of_the_project():
-    """Every package may import polar6d.errors, so it must not pull any of them in."""
-    assert list(project_imports(ROOT / "polar6d" / "errors.py")) == []
+@pytest.mark.parametrize("module", ["errors.py", "cache.py"])
+def test_modules_open_to_all_import_nothing_of_the_project(module):
+    """Every package may import polar6d.errors and polar6d.cache, so they must not pull any of them in."""
+    assert list(project_imports(ROOT / "polar6d" / module)) == []
 
 
 def test_polarimetry_never_imports_pyplot_at_module_level():

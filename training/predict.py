@@ -58,15 +58,21 @@ TEMPLATE_MIN_SCORE = 0.45
 
 
 def template_banks(
-    data_root: str | Path, obj_ids: list[int], views: tuple[int, int] | None = None, progress: bool = True
+    data_root: str | Path,
+    obj_ids: list[int],
+    views: tuple[int, int] | None = None,
+    progress: bool = True,
+    cache: bool = True,
 ) -> dict:
     """{obj_id: ``training.templates.TemplateBank``} of the dataset's models (the PLY's normals, as the
     renderer and the dataset's normal maps use); ``views``: (view directions, in-plane angles), None:
-    ``training.templates.DEFAULT_VIEWS``."""
+    ``training.templates.DEFAULT_VIEWS``; ``cache``: read and keep them in the user's cache
+    (``training.template_cache``), else ray cast them anew."""
     from datagen.layout import read_models_info
 
     from .finetune import load_render_mesh  # lazy: finetune imports this module
-    from .templates import DEFAULT_VIEWS, render_bank
+    from .template_cache import cached_bank
+    from .templates import DEFAULT_VIEWS
 
     info = read_models_info(data_root)
     banks, bar = {}, None
@@ -76,7 +82,8 @@ def template_banks(
         bar = tqdm(total=len(obj_ids), desc="template banks", unit="object", dynamic_ncols=True)
     for oid in obj_ids:
         v, f, n = load_render_mesh(data_root, oid)
-        banks[oid] = render_bank(v, f, n, float(info[oid]["diameter"]), *(views or DEFAULT_VIEWS))
+        diameter = float(info[oid]["diameter"])
+        banks[oid] = cached_bank(v, f, n, diameter, *(views or DEFAULT_VIEWS), cache=cache)
         if bar is not None:
             bar.update(1)
     if bar is not None:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -12,17 +10,18 @@ import trimesh
 
 from datagen.assets.geometry import welded
 from datagen.assets.model import ObjectModel
+from polar6d.cache import cache_root, store_npz
 
 _POSE_CACHE: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def cache_dir() -> Path:
-    """On-disk cache of stable poses: ``$POLAR6D_CACHE_DIR`` or ``~/.cache/polar6d``.
+    """On-disk cache of stable poses: ``stable_poses`` under ``polar6d.cache.cache_root()``.
 
     trimesh's topple analysis takes 1-5 s per object (most of ``polar6d generate``'s start-up);
     its result depends only on the mesh, ``min_probability`` and the trimesh version (all in the key).
     """
-    return Path(os.environ.get("POLAR6D_CACHE_DIR") or Path.home() / ".cache" / "polar6d") / "stable_poses"
+    return cache_root() / "stable_poses"
 
 
 def _disk_load(key: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -38,15 +37,7 @@ def _disk_load(key: str) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def _disk_store(key: str, T: np.ndarray, p: np.ndarray) -> None:
-    folder = cache_dir()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".poses.", suffix=".npz", dir=folder)
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, T=T, p=p)
-        os.replace(tmp, folder / f"{hashlib.sha256(key.encode()).hexdigest()}.npz")
-    except OSError:  # a read-only home is fine: the cache is an optimisation
-        pass
+    store_npz(cache_dir() / f"{hashlib.sha256(key.encode()).hexdigest()}.npz", T=T, p=p)
 
 
 def _mesh_key(mesh: trimesh.Trimesh) -> str:
