@@ -49,16 +49,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rotation",
         default="net",
-        choices=["net", "template"],
+        choices=["net", "template", "aolp"],
         help="net: the network's rotation | template: a teacher's predicted normals and mask matched to "
-        "rendered views of the model, where the match scores at least --template-min-score (README, "
-        "Teacher protocol)",
+        "rendered views of the model, where the match scores at least --template-min-score | aolp: the "
+        "network's rotation and the 24 best distinct templates, the one whose rendered normals explain "
+        "the measured AoLP best (README, Teacher protocol)",
     )
     p.add_argument(
         "--template-min-score",
         type=float,
         default=None,
-        help="with --rotation template: keep the network's rotation below this match score (default 0.45)",
+        help="with --rotation template or aolp: keep the network's rotation below this match score "
+        "(default 0.45)",
     )
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where to run the network")
     p.add_argument("--batch-size", type=int, default=16, help="crops per forward pass")
@@ -87,8 +89,8 @@ def run(args) -> int:
     keys = ("detections", "device", "batch_size", "workers", "source", "min_score", "best_per_object")
     opts = {k: getattr(args, k) for k in keys + ("translation", "rotation")}
     if args.template_min_score is not None:
-        if args.rotation != "template":
-            raise UserError("needs --rotation template", "--template-min-score")
+        if args.rotation not in ("template", "aolp"):
+            raise UserError("needs --rotation template or aolp", "--template-min-score")
         opts["template_min_score"] = args.template_min_score
     report: dict = {}
     try:

@@ -51,10 +51,13 @@ def decode_pose(out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 TRANSLATIONS = ("site", "box")
-ROTATIONS = ("net", "template")
+ROTATIONS = ("net", "template", "aolp")
 # below this match score the network's rotation is kept: the plateau of benchmarks/templates.py --gate
 # on make teacher-cpu's val split (0.4-0.5; thin objects' masks score 0.2-0.25 and match badly)
 TEMPLATE_MIN_SCORE = 0.45
+# rotation="aolp": template candidates per crop and their least separation (training.aolp_refine)
+AOLP_CANDIDATES = 24
+AOLP_MIN_SEP_DEG = 15.0
 
 
 def template_banks(
@@ -91,6 +94,15 @@ def template_banks(
     return banks
 
 
+def _match_inputs(batch: dict, t_site_m: torch.Tensor):
+    """The template matcher's per-crop inputs: ROI squares (B, 4), full-frame K (B, 3, 3), the input
+    translation in mm (B, 3), obj ids (B,); numpy float64."""
+    c, s = batch["roi_center_px"].double().cpu().numpy(), batch["roi_size_px"].double().cpu().numpy()
+    roi = np.concatenate([c - s[:, None] / 2, c + s[:, None] / 2], 1)
+    t_mm = t_site_m.detach().double().cpu().numpy() * 1e3
+    return roi, batch["K"].double().cpu().numpy(), t_mm, batch["obj_id"].cpu().numpy()
+
+
 def template_rot6d(
     maps: tuple[np.ndarray, np.ndarray],
     batch: dict,
@@ -108,17 +120,57 @@ def template_rot6d(
     from .templates import match_rotations
 
     normals, mask = maps
-    c, s = batch["roi_center_px"].double().cpu().numpy(), batch["roi_size_px"].double().cpu().numpy()
-    roi = np.concatenate([c - s[:, None] / 2, c + s[:, None] / 2], 1)
-    K = batch["K"].double().cpu().numpy()
-    t_mm = t_site_m.detach().double().cpu().numpy() * 1e3
-    obj = batch["obj_id"].cpu().numpy()
+    roi, K, t_mm, obj = _match_inputs(batch, t_site_m)
     R_allo, scores = np.zeros((len(obj), 3, 3)), np.zeros(len(obj))
     for oid in np.unique(obj):
         i = np.flatnonzero(obj == oid)
         R_allo[i], scores[i] = match_rotations(banks[int(oid)], mask[i], normals[i], roi[i], K[i], t_mm[i])
     rot6d = matrix_to_rot6d(torch.from_numpy(R_allo)).float()
     return (rot6d, scores) if return_scores else rot6d
+
+
+def aolp_rot6d(
+    maps: tuple[np.ndarray, np.ndarray],
+    batch: dict,
+    out: dict,
+    t_site_m: torch.Tensor,
+    banks: dict,
+    renderers: dict,
+    min_score: float,
+    k: int = AOLP_CANDIDATES,
+    min_sep_deg: float = AOLP_MIN_SEP_DEG,
+):
+    """``rotation="aolp"``: the network's rotation and the k best mutually separated templates
+    (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term at the
+    SITE translation chosen (``training.aolp_refine``). Crops whose best template scores below
+    ``min_score`` keep the network's rotation (their maps match no view).
+
+    Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer} -> rot6d (B, 6)
+    float32 (allocentric), chosen from (B,) int64 (-1: the network's, j: template candidate j).
+    """
+    from .aolp_refine import aolp_costs
+    from .pose import view_rotation
+    from .templates import match_candidates
+
+    normals, mask = maps
+    roi, K, t_mm, obj = _match_inputs(batch, t_site_m)
+    R_net = rot6d_to_matrix(out["rot6d"].detach().double().cpu()).numpy()
+    R_allo, chosen = R_net.copy(), np.full(len(obj), -1, np.int64)
+    for oid in np.unique(obj):
+        i = np.flatnonzero(obj == oid)
+        cands, scores = match_candidates(
+            banks[int(oid)], mask[i], normals[i], roi[i], K[i], t_mm[i], k, min_sep_deg
+        )
+        for c, b in enumerate(i):
+            if scores[c, 0] < min_score:
+                continue
+            allo = np.concatenate([R_net[b][None], cands[c]])  # (1 + k, 3, 3)
+            Rv = view_rotation(torch.from_numpy(t_mm[b])).numpy()
+            R_cam = torch.from_numpy(Rv[None] @ allo)
+            t_c = torch.from_numpy(t_mm[b]).expand(len(allo), 3)
+            j = int(torch.argmin(aolp_costs(renderers[int(oid)], R_cam, t_c, batch, int(b))))
+            R_allo[b], chosen[b] = allo[j], j - 1
+    return matrix_to_rot6d(torch.from_numpy(R_allo)).float(), chosen
 
 
 def box_translation(
@@ -264,9 +316,9 @@ def predict(
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
-    if rotation == "template" and m.kind != "teacher":
+    if rotation in ("template", "aolp") and m.kind != "teacher":
         raise CheckpointError(
-            f"{checkpoint}: rotation 'template' matches a teacher's predicted normals and mask; this "
+            f"{checkpoint}: rotation '{rotation}' matches a teacher's predicted normals and mask; this "
             f"checkpoint is a {m.kind}, which predicts the pose only"
         )
     obj_ids = [int(o) for o in ckpt["obj_ids"]]
@@ -288,7 +340,15 @@ def predict(
     hulls_m = {}
     if translation == "box":  # metres, as the network's translation
         hulls_m = model_hulls_m(ds.reader, obj_ids)
-    banks = template_banks(data_root, obj_ids, template_views, progress) if rotation == "template" else {}
+    with_templates = rotation in ("template", "aolp")
+    banks = template_banks(data_root, obj_ids, template_views, progress) if with_templates else {}
+    renderers = {}
+    if rotation == "aolp":
+        from .aolp_refine import AOLP_SPP
+        from .diffrender import DiffRenderer
+        from .finetune import load_render_mesh  # lazy: finetune imports this module
+
+        renderers = {o: DiffRenderer(*load_render_mesh(data_root, o), spp=AOLP_SPP) for o in obj_ids}
     fit_counts, n_template = dict.fromkeys(FIT_KINDS, 0), 0
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []
@@ -310,6 +370,11 @@ def predict(
             out = {**out, "rot6d": torch.where(use[:, None], rot6d, out["rot6d"].float())}
             R, t_m = decode_pose(out, batch)
             n_template += int(use.sum())
+        elif rotation == "aolp":  # the network's or a template's rotation, whichever fits the AoLP best
+            rot6d, chosen = aolp_rot6d(maps, batch, out, t_m, banks, renderers, template_min_score)
+            out = {**out, "rot6d": rot6d.to(out["rot6d"].device)}
+            R, t_m = decode_pose(out, batch)
+            n_template += int((chosen >= 0).sum())
         if translation == "box":
             R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit or BoxFitConfig())
             for k in kinds:
@@ -339,7 +404,7 @@ def predict(
                 masks.append(maps[1][i])
     if report is not None and translation == "box":
         report["translation"] = fit_counts
-    if report is not None and rotation == "template":
+    if report is not None and with_templates:
         report["rotation"] = {"template": n_template, "net": len(est) - n_template}
     out_csv = Path(out_csv)
     if not with_maps:  # poses only: no ROI maps to score (evaluate --roi names the missing file)

@@ -42,6 +42,7 @@ from torch.nn import functional as F
 from .pose import view_rotation
 
 __all__ = ["TemplateBank", "fibonacci_sphere", "view_rotations", "render_bank", "rectify", "match_rotations"]
+__all__ += ["match_candidates"]
 __all__ += ["BANK_FILL", "DEFAULT_SCALES", "DEFAULT_VIEWS"]
 
 BANK_FILL = 0.6  # the object's diameter spans this fraction of the template's side
@@ -230,7 +231,7 @@ def match_rotations(
     t_mm,
     scales=DEFAULT_SCALES,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Best template per crop: its allocentric rotation and score.
+    """Best template per crop: its allocentric rotation and score (``match_candidates`` with k = 1).
 
     R_cam_obj = R_view(t) R_allo (``training.pose.allo_to_ego``) for whichever translation t the
     caller keeps.
@@ -238,11 +239,33 @@ def match_rotations(
     Shape: mask_roi (B, R, R), normals_roi (B, R, R, 3), roi_xyxy (B, 4), K (B, 3, 3), t_mm (B, 3)
     -> R_allo (B, 3, 3) float64, score (B,) float64 in [-1, 1].
     """
+    R_allo, score = match_candidates(bank, mask_roi, normals_roi, roi_xyxy, K, t_mm, 1, 0.0, scales)
+    return R_allo[:, 0], score[:, 0]
+
+
+def match_candidates(
+    bank: TemplateBank,
+    mask_roi,
+    normals_roi,
+    roi_xyxy,
+    K,
+    t_mm,
+    k: int,
+    min_sep_deg: float,
+    scales=DEFAULT_SCALES,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The k best-scoring templates per crop that are pairwise at least ``min_sep_deg`` apart (greedy
+    non-maximum suppression in SO(3), best first), for a second stage to choose among: where the maps
+    cannot tell turns about an axis apart (the cup without its handle), the k candidates are those turns.
+
+    Shape: as ``match_rotations``, -> R_allo (B, k, 3, 3) float64, score (B, k) float64 (descending; a
+    crop with fewer than k separated templates repeats its last one).
+    """
     M = torch.from_numpy(bank.mask)  # (N, P), no copy
     NM = torch.from_numpy(bank.normals)  # (N, 3P)
     B, n_s = len(roi_xyxy), len(scales)
     if B == 0:
-        return np.zeros((0, 3, 3)), np.zeros(0)
+        return np.zeros((0, k, 3, 3)), np.zeros((0, k))
     mask_roi, normals_roi = torch.as_tensor(mask_roi), torch.as_tensor(normals_roi)
     crops = [rectify(mask_roi[i], normals_roi[i], roi_xyxy[i], K[i], t_mm[i], bank, scales) for i in range(B)]
     P = torch.cat([p for p, _ in crops])  # (B n_s, P)
@@ -250,5 +273,22 @@ def match_rotations(
     # one product per batch: the bank (hundreds of MB) is read once, not once per crop
     inter = M @ P.T  # (N, B n_s)
     score = (NM @ PN.T) / (M.sum(1, keepdim=True) + P.sum(1)[None] - inter).clamp_min(1.0)
-    best, j = score.reshape(len(M), B, n_s).amax(2).max(0)  # over scales, then templates
-    return bank.R_allo[j.numpy()], best.double().numpy()
+    score = score.reshape(len(M), B, n_s).amax(2).T.double().numpy()  # (B, N): best over scales
+    if k == 1:
+        j = score.argmax(1)
+        return bank.R_allo[j][:, None], score[np.arange(B), j][:, None]
+    cos_sep = math.cos(math.radians(min_sep_deg))
+    flat = bank.R_allo.reshape(len(M), 9)
+    idx = np.zeros((B, k), np.int64)
+    for b in range(B):
+        order = np.argsort(-score[b], kind="stable")
+        alive = np.ones(len(order), bool)
+        n = 0
+        while n < k and alive.any():
+            j = order[np.argmax(alive)]  # the best template not suppressed yet
+            idx[b, n] = j
+            n += 1
+            # cos of the geodesic angle to j: (trace(R_j^T R) - 1) / 2
+            alive &= (flat[order] @ flat[j] - 1.0) / 2.0 < cos_sep
+        idx[b, n:] = idx[b, n - 1]
+    return bank.R_allo[idx], np.take_along_axis(score, idx, 1)

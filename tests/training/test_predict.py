@@ -201,3 +201,52 @@ def test_predict_rotation_template_keeps_the_translation_and_picks_bank_views(tr
     with pytest.raises(ValueError, match="rotation: must be one of"):
         predict(ckpt, root, "train", tmp_path / "y.csv", rotation="pnp", progress=False)
     assert not (tmp_path / "y.csv").exists()
+
+
+def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(trained, tmp_path):
+    """Every crop's rotation is the network's or one of the bank's views, whichever has the lowest AoLP
+    term (training.aolp_refine) at SITE's translation, which stays; a score no match reaches keeps the
+    network's rotation."""
+    from training.aolp_refine import aolp_costs
+    from training.data import PoseDataset, build_loader
+    from training.diffrender import DiffRenderer
+    from training.finetune import load_render_mesh
+    from training.modalities import assemble_inputs
+    from training.pose import view_rotation
+    from training.templates import view_rotations
+
+    root, ckpt = trained
+    net, aolp = tmp_path / "net.csv", tmp_path / "aolp.csv"
+    predict(ckpt, root, "train", net, progress=False)
+    report: dict = {}
+    opts = {"progress": False, "rotation": "aolp", "template_views": (40, 8), "report": report}
+    predict(ckpt, root, "train", aolp, template_min_score=-1.0, **opts)
+    a, b = read_bop_results(net), read_bop_results(aolp)
+    assert len(a) == len(b) > 0 and sum(report["rotation"].values()) == len(a)
+    assert report["rotation"]["template"] > 0  # an untrained network's rotation rarely wins
+    ds = PoseDataset(root, "train", input_res=64, output_res=64, train=False, boxes="gt")
+    batch = assemble_inputs(
+        next(iter(build_loader(ds, len(ds), shuffle=False, seed=0, epoch=0))), "polrgb", "cpu"
+    )
+    bank = view_rotations(40, 8)
+    renderers = {}
+    for i, (x, y) in enumerate(zip(a, b, strict=True)):
+        assert (int(batch["scene_id"][i]), int(batch["im_id"][i]), int(batch["obj_id"][i])) == (
+            y.scene_id,
+            y.im_id,
+            y.obj_id,
+        )
+        np.testing.assert_allclose(y.t_mm, x.t_mm, atol=1e-9)  # SITE's translation stays
+        Rv = view_rotation(torch.from_numpy(y.t_mm)).numpy()
+        from_bank = np.abs(bank - Rv.T @ y.R).max(axis=(1, 2)).min() < 1e-5
+        assert from_bank or np.abs(y.R - x.R).max() < 1e-6
+        if from_bank:  # the chosen view explains the AoLP at least as well as the network's rotation
+            if y.obj_id not in renderers:
+                renderers[y.obj_id] = DiffRenderer(*load_render_mesh(root, y.obj_id), spp=1)
+            R = torch.from_numpy(np.stack([y.R, x.R]))
+            cost = aolp_costs(renderers[y.obj_id], R, torch.from_numpy(y.t_mm).expand(2, 3), batch, i)
+            assert float(cost[0]) <= float(cost[1]) + 1e-6
+    predict(ckpt, root, "train", aolp, template_min_score=2.0, **opts)
+    assert report["rotation"] == {"template": 0, "net": len(a)}
+    for x, y in zip(a, read_bop_results(aolp), strict=True):
+        np.testing.assert_allclose(y.R, x.R, atol=1e-6)

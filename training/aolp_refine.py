@@ -1,0 +1,50 @@
+"""Choose among candidate rotations of a crop by the measured angle of linear polarisation (AoLP).
+
+Why: the teacher's predicted mask and normals lose the few pixels that show a cup's or a teapot's
+turn about its axis (handle, spout), so template matching on them (``training.templates``) returns
+one of many turns that fit equally well. The measured AoLP still sees those pixels: at the
+ground-truth axis and translation, the candidate turn with the lowest AoLP term is the right one for
+98-100 % of the cup and teapot test crops of ``make teacher-cpu`` (README, "Teacher protocol").
+
+Cost of a candidate: ``training.selfsup.physics_aolp`` -- the same term fine-tuning can use -- of the
+normals rendered at (R_cam_obj candidate, t) in the crop's own camera (``training.diffrender``), on
+the pixels inside the candidate's own rendered silhouette (so a candidate is charged for where it
+puts the object, handle included), weighted by the measured DoLP. The candidate with the lowest cost
+wins. No labels and no training: it runs on captures as on synthetic data.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .diffrender import DiffRenderer
+from .selfsup import measured_aolp, measured_dolp, physics_aolp
+
+__all__ = ["aolp_costs", "AOLP_SPP"]
+
+AOLP_SPP = 1  # the cost reads the pixel-centre normals and the interior only: no coverage noise to average
+
+
+def aolp_costs(
+    renderer: DiffRenderer,
+    R_cam_obj: torch.Tensor,
+    t_mm: torch.Tensor,
+    batch: dict,
+    i: int,
+) -> torch.Tensor:
+    """AoLP term of each candidate pose of crop ``i`` of an ``assemble_inputs`` batch.
+
+    Shape: R_cam_obj (k, 3, 3), t_mm (k, 3) candidate poses of the crop's object (camera frame, mm);
+    batch aolp (B, 2, R, R), stokes (B, 3, C, R, R), K_crop (B, 3, 3), valid_in (B, 1, R, R),
+    prior_eta (B,) -> (k,) float32 costs in [0, 1] (1 also where a candidate covers no valid pixel).
+    """
+    k = R_cam_obj.shape[0]
+    res = batch["aolp"].shape[-1]
+    K = batch["K_crop"][i : i + 1].float().cpu().expand(k, 3, 3)
+    with torch.no_grad():
+        out = renderer.render(R_cam_obj.float().cpu(), t_mm.float().cpu(), K, (res, res), seed=0)
+        phi = measured_aolp(batch["aolp"][i : i + 1].float().cpu())[0].expand(k, res, res)
+        rho = measured_dolp(batch["stokes"][i : i + 1].float().cpu())[0].expand(k, res, res)
+        use = out.interior & (batch["valid_in"][i, 0].cpu() > 0)
+        cost = physics_aolp(phi, rho, out.normals_cam, K, float(batch["prior_eta"][i]), use)
+    return torch.where(use.flatten(1).any(1), cost, torch.ones_like(cost))
