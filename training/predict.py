@@ -4,7 +4,9 @@ teacher) writing.
 Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z; the frame's K, the ROI, the
 object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). With ``rotation="template"``
 (a teacher), R_allo is instead the best match of the predicted normals and mask in a bank of rendered
-views of the model (``training.templates``). With ``translation="box"``, t is then fitted to the input
+views of the model (``training.templates``); with ``rotation="aolp"``, whichever of the network's
+rotation and the best distinct templates explains the measured AoLP best (``training.aolp_refine``).
+With ``translation="box"``, t is then fitted to the input
 box at R_allo (``training.boxfit``), SITE's t where the fit is refused. The CSV holds R_cam_obj
 row-major and t in mm; the ROI npz the predicted normals and mask probability resampled to 64 x 64
 over the ROI square. A checkpoint estimates the objects it was trained on (``obj_ids``), which may
@@ -136,22 +138,28 @@ def aolp_rot6d(
     t_site_m: torch.Tensor,
     banks: dict,
     renderers: dict,
+    hulls_m: dict[int, np.ndarray],
     min_score: float,
     k: int = AOLP_CANDIDATES,
     min_sep_deg: float = AOLP_MIN_SEP_DEG,
+    box_fit: BoxFitConfig | None = None,
 ):
     """``rotation="aolp"``: the network's rotation and the k best mutually separated templates
-    (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term at the
-    SITE translation chosen (``training.aolp_refine``). Crops whose best template scores below
-    ``min_score`` keep the network's rotation (their maps match no view).
+    (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term chosen
+    (``training.aolp_refine``). Each candidate is scored at the translation fitted to the input box at
+    its own rotation (``training.boxfit``; SITE's where the fit is refused): the term compares pixels,
+    and SITE's few-pixel and ~5 % depth errors misplace the handle a candidate is judged by. Crops whose
+    best template scores below ``min_score`` keep the network's rotation (their maps match no view).
 
-    Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer} -> rot6d (B, 6)
-    float32 (allocentric), chosen from (B,) int64 (-1: the network's, j: template candidate j).
+    Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer}; hulls_m as
+    ``box_translation`` -> rot6d (B, 6) float32 (allocentric), chosen from (B,) int64 (-1: the
+    network's, j: template candidate j).
     """
     from .aolp_refine import aolp_costs
     from .pose import view_rotation
     from .templates import match_candidates
 
+    cfg = box_fit or BoxFitConfig()
     normals, mask = maps
     roi, K, t_mm, obj = _match_inputs(batch, t_site_m)
     R_net = rot6d_to_matrix(out["rot6d"].detach().double().cpu()).numpy()
@@ -165,10 +173,17 @@ def aolp_rot6d(
             if scores[c, 0] < min_score:
                 continue
             allo = np.concatenate([R_net[b][None], cands[c]])  # (1 + k, 3, 3)
-            Rv = view_rotation(torch.from_numpy(t_mm[b])).numpy()
-            R_cam = torch.from_numpy(Rv[None] @ allo)
-            t_c = torch.from_numpy(t_mm[b]).expand(len(allo), 3)
-            j = int(torch.argmin(aolp_costs(renderers[int(oid)], R_cam, t_c, batch, int(b))))
+            box, wh = batch["box_xywh"][b].tolist(), tuple(int(v) for v in batch["image_wh"][b])
+            t_fit = np.stack(
+                [
+                    fit_translation_to_box(Ra, t_mm[b] / 1e3, box, hulls_m[int(oid)], K[b], cfg, wh)[0]
+                    for Ra in allo
+                ]
+            )
+            Rv = view_rotation(torch.from_numpy(t_fit)).numpy()  # (1 + k, 3, 3)
+            R_cam = torch.from_numpy(Rv @ allo)
+            cost = aolp_costs(renderers[int(oid)], R_cam, torch.from_numpy(t_fit * 1e3), batch, int(b))
+            j = int(torch.argmin(cost))
             R_allo[b], chosen[b] = allo[j], j - 1
     return matrix_to_rot6d(torch.from_numpy(R_allo)).float(), chosen
 
@@ -302,7 +317,7 @@ def predict(
     or "box" (fitted to the input box, ``box_translation``). ``rotation``: "net" (the network's) or
     "template" (a teacher's maps matched to rendered views, ``template_rot6d``, where the match scores at
     least ``template_min_score``, else the network's; ``template_views``: the bank's view directions and
-    in-plane angles). ``report``, when given, receives
+    in-plane angles) or "aolp" (``aolp_rot6d``, with the same gate). ``report``, when given, receives
     ``translation`` {kind: count} (``FIT_KINDS``, "box" only) and ``rotation`` {"template", "net"}
     counts ("template" only).
 
@@ -338,7 +353,7 @@ def predict(
     )
     loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
     hulls_m = {}
-    if translation == "box":  # metres, as the network's translation
+    if translation == "box" or rotation == "aolp":  # metres, as the network's translation
         hulls_m = model_hulls_m(ds.reader, obj_ids)
     with_templates = rotation in ("template", "aolp")
     banks = template_banks(data_root, obj_ids, template_views, progress) if with_templates else {}
@@ -371,7 +386,9 @@ def predict(
             R, t_m = decode_pose(out, batch)
             n_template += int(use.sum())
         elif rotation == "aolp":  # the network's or a template's rotation, whichever fits the AoLP best
-            rot6d, chosen = aolp_rot6d(maps, batch, out, t_m, banks, renderers, template_min_score)
+            rot6d, chosen = aolp_rot6d(
+                maps, batch, out, t_m, banks, renderers, hulls_m, template_min_score, box_fit=box_fit
+            )
             out = {**out, "rot6d": rot6d.to(out["rot6d"].device)}
             R, t_m = decode_pose(out, batch)
             n_template += int((chosen >= 0).sum())
