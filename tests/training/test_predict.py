@@ -205,9 +205,10 @@ def test_predict_rotation_template_keeps_the_translation_and_picks_bank_views(tr
 
 def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(trained, tmp_path):
     """Every crop's rotation is the network's or one of the bank's views, whichever has the lowest AoLP
-    term (training.aolp_refine) at SITE's translation, which stays; a score no match reaches keeps the
-    network's rotation."""
+    term (training.aolp_refine) at the translation fitted to the box at its rotation; SITE's translation
+    stays in the output; a score no match reaches keeps the network's rotation."""
     from training.aolp_refine import aolp_costs
+    from training.boxfit import fit_translation_to_box, model_hulls_m
     from training.data import PoseDataset, build_loader
     from training.diffrender import DiffRenderer
     from training.finetune import load_render_mesh
@@ -229,6 +230,7 @@ def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(traine
         next(iter(build_loader(ds, len(ds), shuffle=False, seed=0, epoch=0))), "polrgb", "cpu"
     )
     bank = view_rotations(40, 8)
+    hulls = model_hulls_m(ds.reader, sorted({e.obj_id for e in b}))
     renderers = {}
     for i, (x, y) in enumerate(zip(a, b, strict=True)):
         assert (int(batch["scene_id"][i]), int(batch["im_id"][i]), int(batch["obj_id"][i])) == (
@@ -240,11 +242,21 @@ def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(traine
         Rv = view_rotation(torch.from_numpy(y.t_mm)).numpy()
         from_bank = np.abs(bank - Rv.T @ y.R).max(axis=(1, 2)).min() < 1e-5
         assert from_bank or np.abs(y.R - x.R).max() < 1e-6
-        if from_bank:  # the chosen view explains the AoLP at least as well as the network's rotation
+        if from_bank:  # the chosen view explains the AoLP at least as well as the network's rotation,
+            # each scored at the translation fitted to the input box at its own rotation
             if y.obj_id not in renderers:
                 renderers[y.obj_id] = DiffRenderer(*load_render_mesh(root, y.obj_id), spp=1)
-            R = torch.from_numpy(np.stack([y.R, x.R]))
-            cost = aolp_costs(renderers[y.obj_id], R, torch.from_numpy(y.t_mm).expand(2, 3), batch, i)
+            R_cam, t_fit = [], []
+            for R in (y.R, x.R):
+                R_allo = Rv.T @ R
+                t, _ = fit_translation_to_box(
+                    R_allo, y.t_mm / 1e3, batch["box_xywh"][i].tolist(), hulls[y.obj_id],
+                    batch["K"][i].double().numpy(), image_wh=tuple(int(v) for v in batch["image_wh"][i]),
+                )  # fmt: skip
+                t_fit.append(t * 1e3)
+                R_cam.append(view_rotation(torch.from_numpy(t)).numpy() @ R_allo)
+            R_c, t_c = torch.from_numpy(np.stack(R_cam)), torch.from_numpy(np.stack(t_fit))
+            cost = aolp_costs(renderers[y.obj_id], R_c, t_c, batch, i)
             assert float(cost[0]) <= float(cost[1]) + 1e-6
     predict(ckpt, root, "train", aolp, template_min_score=2.0, **opts)
     assert report["rotation"] == {"template": 0, "net": len(a)}
