@@ -7,8 +7,9 @@ file format and the Mitsuba version that ray cast it. So a changed model or sett
 entry and never reads a stale one. Entries live under ``polar6d.cache.cache_root() / "template_banks"``
 (``$POLAR6D_CACHE_DIR``, else ``~/.cache/polar6d``): not in the dataset or run folder, which other
 commands treat as read only. Size: the mask as bits and the normals of the hit pixels only, float32
-(about 40 MB per object at the default 300 x 36 views of 32 x 32 px). A damaged entry is rendered again
-with a warning and replaced; a read-only cache folder only costs the render.
+(5-30 MB per object at the default 300 x 36 views of 32 x 32 px; 91 MB for the six built-in
+objects). A damaged entry is rendered again with a warning and replaced; a read-only cache folder
+only costs the render.
 """
 
 from __future__ import annotations
