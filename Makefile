@@ -84,20 +84,31 @@ teacher-cpu: setup
 # an ablation row); TRANSLATION: as for teacher-cpu (the four predicts of the capture test split);
 # ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
 # (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
+# TRAIN_BOXES=gt: fine-tune on the capture train split's GT visible boxes (`polar6d detect gt`) instead
+# of the detector's, to separate the detector from the self-supervised losses (docs/selfsup.md); an OUT
+# keeps the boxes it was fine-tuned with (a rerun with the other setting is refused: use another OUT).
 TEACHER        ?=
 FT_STEPS       ?= 600
 CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
 STUDENT_FLAGS  ?=
 FT_FLAGS       ?=
 ABLATIONS      ?= 0
+TRAIN_BOXES    ?= detect
 ABLATION_ROWS  ?= no_physics:finetune.w_physics=0 no_lambda:finetune.lambda_weighting=false no_mask:finetune.w_mask=0
 DETECT_PRESET  ?= $(if $(filter 1,$(PRETRAINED)),cpu,cpu-scratch)
 selfsup-cpu: setup
-	@set -e; out="$(or $(OUT),runs/selfsup-cpu)"; p6d="$(CURDIR)/$(VENV)/bin/polar6d"; py="$(CURDIR)/$(PY)"; mkdir -p "$$out"; \
+	@set -e; out="$(or $(OUT),runs/selfsup-cpu)"; p6d="$(CURDIR)/$(VENV)/bin/polar6d"; py="$(CURDIR)/$(PY)"; \
 	stage() { name=$$1; shift; t0=$$(date +%s); echo "selfsup-cpu: $$name ..."; "$$@"; \
 	  echo "selfsup-cpu: $$name took $$(( $$(date +%s) - t0 )) s"; }; \
 	resume() { [ -f "$$1/checkpoints/last.pt" ] && echo --resume || true; }; \
 	t_all=$$(date +%s); teacher="$(TEACHER)"; \
+	case "$(TRAIN_BOXES)" in detect) dtrain="$$out/detections_train.json"; dset=polar6d-detect;; \
+	  gt) dtrain="$$out/detections_train_gt.json"; dset=gt-boxes;; \
+	  *) echo "selfsup-cpu: TRAIN_BOXES must be detect or gt, got $(TRAIN_BOXES)"; exit 2;; esac; \
+	prev=$$(cat "$$out/train_boxes" 2>/dev/null || { [ -d "$$out/student_selfsup" ] && echo detect; } || true); \
+	if [ -n "$$prev" ] && [ "$$prev" != "$(TRAIN_BOXES)" ]; then \
+	  echo "selfsup-cpu: $$out was fine-tuned with TRAIN_BOXES=$$prev; use another OUT"; exit 2; fi; \
+	mkdir -p "$$out"; echo "$(TRAIN_BOXES)" > "$$out/train_boxes"; \
 	if [ -z "$$teacher" ]; then stage teacher $(MAKE) --no-print-directory teacher-cpu OUT="$$out/teacher"; \
 	  teacher="$$out/teacher"; fi; \
 	tckpt="$$teacher/run/checkpoints/best.pt"; \
@@ -109,17 +120,19 @@ selfsup-cpu: setup
 	  if [ "$$det" -nt "$$out/detector/checkpoints/best.pt" ]; then echo "selfsup-cpu: detect $$s: $$det is newer than the detector, kept"; \
 	  else stage "detect $$s" "$$p6d" detect predict --checkpoint "$$out/detector/checkpoints/best.pt" \
 	    --data "$$out/capture" --split $$s --source raw --out "$$det"; fi; done; \
+	if [ "$(TRAIN_BOXES)" = gt ]; then \
+	  stage "gt boxes train" "$$p6d" detect gt --data "$$out/capture" --split train --out "$$dtrain"; fi; \
 	stage lower "$$p6d" pretrain --preset student-cpu --data "$$teacher/data" --out "$$out/student_lower" \
 	  --seed $(SEED) $(STUDENT_FLAGS) $$(resume "$$out/student_lower"); \
 	stage selfsup "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
-	  --data "$$out/capture" --split train --detections "$$out/detections_train.json" --source raw \
+	  --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
 	  --steps $(FT_STEPS) $(FT_FLAGS) --out "$$out/student_selfsup" $$(resume "$$out/student_selfsup"); \
 	stage upper "$$p6d" pretrain --preset student-cpu --data "$$out/capture" --source raw \
 	  --init "$$out/student_lower/checkpoints/best.pt" $(STUDENT_FLAGS) --max-steps $(FT_STEPS) --seed $(SEED) \
 	  --out "$$out/student_upper" $$(resume "$$out/student_upper"); \
 	abl=; if [ "$(ABLATIONS)" = 1 ]; then for a in $(ABLATION_ROWS); do row=$${a%%:*}; \
 	  stage "ablation $$row" "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
-	    --data "$$out/capture" --split train --detections "$$out/detections_train.json" --source raw \
+	    --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
 	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
 	  abl="$$abl $$row"; done; fi; \
 	for m in teacher lower selfsup upper $$abl; do \
@@ -130,7 +143,7 @@ selfsup-cpu: setup
 	    --json "$$out/eval_$$m.json" --no-progress > /dev/null; done; \
 	"$$py" -m eval.table3 --teacher "$$out/eval_teacher.json" --lower "$$out/eval_lower.json" \
 	  --selfsup "$$out/eval_selfsup.json" --upper "$$out/eval_upper.json" --out "$$out/table3.json" \
-	  --setting detections_train=polar6d-detect --setting test_boxes=gt --setting source=raw \
+	  --setting detections_train=$$dset --setting test_boxes=gt --setting source=raw \
 	  --setting finetune_steps=$(FT_STEPS) --setting translation=$(TRANSLATION) --setting teacher="$$teacher" \
 	  $$(for m in $$abl; do echo --ablation "$$m=$$out/eval_$$m.json"; done); \
 	echo "selfsup-cpu: all stages took $$(( $$(date +%s) - t_all )) s; Table 3 in $$out/table3.json"

@@ -1,5 +1,6 @@
 """``polar6d detect``: train a 2D detector on a dataset (``train``), write the BOP detections JSON of a
-split (``predict``), or print AP50 per object of a split (``eval``). See docs/detect.md."""
+split (``predict``), print AP50 per object of a split (``eval``), or write a labelled split's GT
+visible boxes in the same format (``gt``). See docs/detect.md."""
 
 from __future__ import annotations
 
@@ -44,6 +45,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--source", choices=["pol", "raw"], default=None, help="inputs from pol/ or raw/ mosaics")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = sub.add_parser(
+        "gt",
+        help="write a labelled split's GT visible boxes as a BOP detections JSON (score 1), to separate "
+        "the detector from what runs on its boxes",
+    )
+    g.add_argument("--data", required=True, type=Path, help="dataset folder (with scene_gt*.json)")
+    g.add_argument("--split", default="test", help="split (default: test)")
+    g.add_argument("--out", required=True, type=Path, help="detections JSON (BOP format)")
     for name, what in (
         ("predict", "write the BOP detections JSON of a split"),
         ("eval", "print AP50 per object"),
@@ -102,6 +111,23 @@ def _train(args) -> int:
     trainer = DetectTrainer(cfg, args.data, args.out, resume=args.resume, progress=not args.no_progress)
     s = trainer.fit()
     print(f"detect train: {s['step']} steps, epoch {s['epoch']}, best {s['best']}; run in {args.out}")
+    return 0
+
+
+def _gt(args) -> int:
+    from datagen.reader import DatasetReader
+    from polar6d.cli import UserError
+
+    from .detect.predict import gt_detections, write_detections
+
+    if not (args.data / args.split).is_dir():
+        raise UserError(f"split '{args.split}' not found", str(args.data / args.split))
+    try:
+        dets = gt_detections(DatasetReader(args.data), args.split)
+    except (FileNotFoundError, KeyError) as e:
+        raise UserError(f"split '{args.split}' has no ground truth ({e})", str(args.data)) from None
+    n = write_detections(args.out, dets)
+    print(f"detect gt: {n} GT visible boxes in {len(dets)} frames -> {args.out}")
     return 0
 
 
@@ -171,6 +197,8 @@ def run(args) -> int:
     try:
         if args.detect_command == "train":
             return _train(args)
+        if args.detect_command == "gt":
+            return _gt(args)
         return _predict_or_eval(args)
     except Polar6dError:
         raise  # printed by polar6d.cli as it is

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from datagen.reader import DatasetReader
 from polar6d.cli import main as cli_main
 from training.config import resolve as resolve_teacher
 from training.data import read_detections
@@ -319,3 +320,28 @@ def test_bad_input_is_one_line_exit_2(tiny, trained, tmp_path, capsys):
         err = capsys.readouterr().err
         assert needle in err and err.count("\n") == 1, (argv, err)
     assert not out.exists() and not (tmp_path / "r").exists()
+
+
+def test_detect_gt_boxes_score_ap_one_and_predict_as_gt_boxes(tiny, tmp_path, capsys):
+    """``detect gt`` writes every visible instance's bbox_visib (score 1), which the AP code scores 1 for
+    each object; a split that does not exist is one line, exit 2, no file."""
+    out = tmp_path / "gt.json"
+    assert cli_main(["detect", "gt", "--data", str(tiny), "--split", "val", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    reader = DatasetReader(tiny)
+    want = sorted(
+        (sid, iid, g["obj_id"], tuple(g["bbox_visib"]))
+        for sid, iid in reader.frames("val")
+        for g in reader.gt("val", sid, iid)
+        if g["px_count_visib"] > 0
+    )
+    got = sorted((r["scene_id"], r["image_id"], r["category_id"], tuple(r["bbox"])) for r in rows)
+    assert got == want and {r["score"] for r in rows} == {1.0}
+    capsys.readouterr()
+    assert cli_main(["detect", "eval", "--data", str(tiny), "--split", "val", "--detections", str(out)]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert "AP50 mean 1.000" in line and "n/a" not in line
+    # a split without labels: one line naming it, exit 2, nothing written
+    bad = tmp_path / "nope.json"
+    assert cli_main(["detect", "gt", "--data", str(tiny), "--split", "nosuch", "--out", str(bad)]) == 2
+    assert not bad.exists()

@@ -18,7 +18,7 @@ from datagen.layout import atomic_write_bytes, to_json_bytes
 from .data import DetectionDataset
 from .train import load_detector, predict_frames
 
-__all__ = ["detect_split", "write_detections", "detections_to_bop"]
+__all__ = ["detect_split", "write_detections", "detections_to_bop", "gt_detections"]
 
 
 def detections_to_bop(dets: dict[tuple[int, int], list[dict]], seconds: dict | None = None) -> list[dict]:
@@ -45,6 +45,21 @@ def write_detections(path: str | Path, dets: dict, seconds: dict | None = None) 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(path), to_json_bytes(rows))
     return len(rows)
+
+
+def gt_detections(reader, split: str) -> dict[tuple[int, int], list[dict]]:
+    """The split's ground-truth visible boxes as detections (score 1): every instance with a visible
+    pixel and a box of positive width and height, ``bbox_visib`` as the boxes of ``PoseDataset``'s
+    ``boxes="gt"``. For protocols that separate the detector from what runs on its boxes (``polar6d
+    detect gt``). Shape: {(scene_id, im_id): [dict(obj_id, bbox, score)]}, as ``detect_split``."""
+    out = {}
+    for sid, iid in reader.frames(split):
+        out[(sid, iid)] = [
+            {"obj_id": int(g["obj_id"]), "bbox": [float(v) for v in g["bbox_visib"]], "score": 1.0}
+            for g in reader.gt(split, sid, iid)
+            if g["px_count_visib"] > 0 and g["bbox_visib"][2] > 0 and g["bbox_visib"][3] > 0
+        ]
+    return out
 
 
 def detect_split(
