@@ -4,7 +4,9 @@ Why: the teacher's predicted mask and normals lose the few pixels that show a cu
 turn about its axis (handle, spout), so template matching on them (``training.templates``) returns
 one of many turns that fit equally well. The measured AoLP still sees those pixels: at the
 ground-truth axis and translation, the candidate turn with the lowest AoLP term is the right one for
-98-100 % of the cup and teapot test crops of ``make teacher-cpu`` (README, "Teacher protocol").
+98-100 % of the cup and teapot test crops of ``make teacher-cpu``; at SITE's translation for 12-13 %,
+at the translation fitted to the box at each candidate's rotation (what ``predict --rotation aolp``
+passes) for 70-85 % (README, "Teacher protocol").
 
 Cost of a candidate: ``training.selfsup.physics_aolp`` -- the same term fine-tuning can use -- of the
 normals rendered at (R_cam_obj candidate, t) in the crop's own camera (``training.diffrender``), on

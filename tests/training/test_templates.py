@@ -126,3 +126,25 @@ def test_an_off_grid_rotation_lands_on_a_neighbour_and_the_handle_decides(mug_ba
         turned.append(re(R_est[0], flip))
     assert max(errs) < 25.0
     assert min(turned) > 90.0
+
+
+def test_candidates_are_separated_best_first_and_hold_the_handle_less_turns(mug_bank):
+    """match_candidates: k templates pairwise >= min_sep apart, scores descending, the first one
+    match_rotations' answer, and the true view among them."""
+    from training.templates import match_candidates
+
+    mesh, bank = mug_bank
+    t_mm = np.array([30.0, 20.0, 580.0])
+    R_allo = bank.R_allo[next(j for j in range(0, len(bank.R_allo), 13) if _handle_in_view(bank.R_allo[j]))]
+    R_cam = view_rotation(torch.from_numpy(t_mm)).numpy() @ R_allo
+    mask, normals, roi = _render_roi_maps(mesh, R_cam, t_mm)
+    args = (mask[None], normals[None], roi[None], K[None], t_mm[None])
+    R_c, s = match_candidates(bank, *args, 12, 20.0)
+    R_1, s_1 = match_rotations(bank, *args)
+    assert R_c.shape == (1, 12, 3, 3) and s.shape == (1, 12)
+    assert np.all(np.diff(s[0]) <= 1e-12) and s[0, 0] == pytest.approx(s_1[0])
+    np.testing.assert_allclose(R_c[0, 0], R_1[0])
+    ang = np.array([[re(a, b) for b in R_c[0]] for a in R_c[0]])
+    assert ang[~np.eye(12, dtype=bool)].min() >= 20.0 - 1e-6
+    # the true rotation is among the candidates (grid neighbours ~16-20 deg apart)
+    assert min(re(R, R_allo) for R in R_c[0]) < 12.0
