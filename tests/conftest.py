@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
 
@@ -12,10 +10,7 @@ def private_cache_dir(tmp_path_factory):
     """The suite's derived-data cache (``polar6d.cache``: stable poses, template banks) lives in a
     folder of its own, so tests neither read the user's entries nor leave any behind. Subprocesses
     (CLI runs, Ray workers) inherit it through the environment."""
-    old = os.environ.get("POLAR6D_CACHE_DIR")
-    os.environ["POLAR6D_CACHE_DIR"] = str(tmp_path_factory.mktemp("polar6d_cache"))
+    mp = pytest.MonkeyPatch()
+    mp.setenv("POLAR6D_CACHE_DIR", str(tmp_path_factory.mktemp("polar6d_cache")))
     yield
-    if old is None:
-        os.environ.pop("POLAR6D_CACHE_DIR", None)
-    else:
-        os.environ["POLAR6D_CACHE_DIR"] = old
+    mp.undo()

@@ -139,10 +139,10 @@ def aolp_rot6d(
     banks: dict,
     renderers: dict,
     hulls_m: dict[int, np.ndarray],
+    box_fit: BoxFitConfig,
     min_score: float,
     k: int = AOLP_CANDIDATES,
     min_sep_deg: float = AOLP_MIN_SEP_DEG,
-    box_fit: BoxFitConfig | None = None,
 ):
     """``rotation="aolp"``: the network's rotation and the k best mutually separated templates
     (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term chosen
@@ -151,15 +151,14 @@ def aolp_rot6d(
     and SITE's few-pixel and ~5 % depth errors misplace the handle a candidate is judged by. Crops whose
     best template scores below ``min_score`` keep the network's rotation (their maps match no view).
 
-    Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer}; hulls_m as
-    ``box_translation`` -> rot6d (B, 6) float32 (allocentric), chosen from (B,) int64 (-1: the
+    Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer}; hulls_m, box_fit
+    as ``box_translation`` -> rot6d (B, 6) float32 (allocentric), chosen from (B,) int64 (-1: the
     network's, j: template candidate j).
     """
     from .aolp_refine import aolp_costs
     from .pose import view_rotation
     from .templates import match_candidates
 
-    cfg = box_fit or BoxFitConfig()
     normals, mask = maps
     roi, K, t_mm, obj = _match_inputs(batch, t_site_m)
     R_net = rot6d_to_matrix(out["rot6d"].detach().double().cpu()).numpy()
@@ -176,7 +175,7 @@ def aolp_rot6d(
             box, wh = batch["box_xywh"][b].tolist(), tuple(int(v) for v in batch["image_wh"][b])
             t_fit = np.stack(
                 [
-                    fit_translation_to_box(Ra, t_mm[b] / 1e3, box, hulls_m[int(oid)], K[b], cfg, wh)[0]
+                    fit_translation_to_box(Ra, t_mm[b] / 1e3, box, hulls_m[int(oid)], K[b], box_fit, wh)[0]
                     for Ra in allo
                 ]
             )
@@ -328,6 +327,7 @@ def predict(
         raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
     if rotation not in ROTATIONS:
         raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
+    box_fit = box_fit or BoxFitConfig()
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
@@ -387,13 +387,13 @@ def predict(
             n_template += int(use.sum())
         elif rotation == "aolp":  # the network's or a template's rotation, whichever fits the AoLP best
             rot6d, chosen = aolp_rot6d(
-                maps, batch, out, t_m, banks, renderers, hulls_m, template_min_score, box_fit=box_fit
+                maps, batch, out, t_m, banks, renderers, hulls_m, box_fit, template_min_score
             )
             out = {**out, "rot6d": rot6d.to(out["rot6d"].device)}
             R, t_m = decode_pose(out, batch)
             n_template += int((chosen >= 0).sum())
         if translation == "box":
-            R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit or BoxFitConfig())
+            R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit)
             for k in kinds:
                 fit_counts[k] += 1
         dt = (time.perf_counter() - t0) / R.shape[0]

@@ -274,9 +274,6 @@ def match_candidates(
     inter = M @ P.T  # (N, B n_s)
     score = (NM @ PN.T) / (M.sum(1, keepdim=True) + P.sum(1)[None] - inter).clamp_min(1.0)
     score = score.reshape(len(M), B, n_s).amax(2).T.double().numpy()  # (B, N): best over scales
-    if k == 1:
-        j = score.argmax(1)
-        return bank.R_allo[j][:, None], score[np.arange(B), j][:, None]
     cos_sep = math.cos(math.radians(min_sep_deg))
     flat = bank.R_allo.reshape(len(M), 9)
     idx = np.zeros((B, k), np.int64)

@@ -48,18 +48,20 @@ def write_detections(path: str | Path, dets: dict, seconds: dict | None = None) 
 
 
 def gt_detections(reader, split: str) -> dict[tuple[int, int], list[dict]]:
-    """The split's ground-truth visible boxes as detections (score 1): every instance with a visible
-    pixel and a box of positive width and height, ``bbox_visib`` as the boxes of ``PoseDataset``'s
-    ``boxes="gt"``. For protocols that separate the detector from what runs on its boxes (``polar6d
-    detect gt``). Shape: {(scene_id, im_id): [dict(obj_id, bbox, score)]}, as ``detect_split``."""
-    out = {}
-    for sid, iid in reader.frames(split):
-        out[(sid, iid)] = [
-            {"obj_id": int(g["obj_id"]), "bbox": [float(v) for v in g["bbox_visib"]], "score": 1.0}
-            for g in reader.gt(split, sid, iid)
-            if g["px_count_visib"] > 0 and g["bbox_visib"][2] > 0 and g["bbox_visib"][3] > 0
+    """The split's ground-truth visible boxes as detections (score 1): every instance ``gt_for_ap``
+    lists (a visible pixel, its ``bbox_visib``, as ``PoseDataset``'s ``boxes="gt"``) whose box has a
+    positive width and height. For protocols that separate the detector from what runs on its boxes
+    (``polar6d detect gt``). Shape: {(scene_id, im_id): [dict(obj_id, bbox, score)]}, as ``detect_split``."""
+    from .ap import gt_for_ap
+
+    return {
+        key: [
+            {"obj_id": int(g["obj_id"]), "bbox": [float(v) for v in g["bbox"]], "score": 1.0}
+            for g in gts
+            if g["bbox"][2] > 0 and g["bbox"][3] > 0
         ]
-    return out
+        for key, gts in gt_for_ap(reader, split).items()
+    }
 
 
 def detect_split(
