@@ -12,7 +12,10 @@ Cost of a candidate: ``training.selfsup.physics_aolp`` -- the same term fine-tun
 normals rendered at (R_cam_obj candidate, t) in the crop's own camera (``training.diffrender``), on
 the pixels inside the candidate's own rendered silhouette (so a candidate is charged for where it
 puts the object, handle included), weighted by the measured DoLP. The candidate with the lowest cost
-wins. No labels and no training: it runs on captures as on synthetic data.
+wins. No labels and no training: it runs on captures as on synthetic data. The candidates themselves
+are ranked with the measured AoLP too (``training.templates.match_candidates``' ``polar``), which puts
+a view within 20 deg of the truth among 24 for 87 % / 56 % of those cup / teapot crops (39 / 7 %
+by the maps alone).
 """
 
 from __future__ import annotations

@@ -28,6 +28,10 @@ per crop for all templates and scales.
 
 Decode: R_allo_j of the best (template, scale), so R_cam_obj = R_view(t) R_allo_j; the translation
 stays the caller's (``predict``: SITE's, or fitted to the box at this rotation).
+
+Measured AoLP (``match_candidates``' ``polar``, used by ``predict --rotation aolp``): the crop's AoLP
+is resampled on the same grids (``rectify_aolp``) and correlated with the diffuse AoLP each template's
+normals imply (``bank_aolp``); the agreement is added to the score before the candidates are ranked.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from torch.nn import functional as F
 from .pose import view_rotation
 
 __all__ = ["TemplateBank", "fibonacci_sphere", "view_rotations", "render_bank", "rectify", "match_rotations"]
-__all__ += ["match_candidates"]
+__all__ += ["match_candidates", "RectifyGrids", "rectify_grids", "rectify_aolp", "BankAoLP", "bank_aolp"]
 __all__ += ["BANK_FILL", "DEFAULT_SCALES", "DEFAULT_VIEWS"]
 
 BANK_FILL = 0.6  # the object's diameter spans this fraction of the template's side
@@ -167,6 +171,53 @@ def render_bank(
     return TemplateBank(R, mask, normals, offset, float(f), float(z0), int(size))
 
 
+class RectifyGrids(NamedTuple):
+    """Where a crop's template-camera pixels fall in its ROI square: one grid_sample grid (1, S, S, 2)
+    per scale, and the rotation R_view(t) (3, 3) from the allocentric frame to the camera's."""
+
+    grids: list
+    R_view: np.ndarray
+
+
+def rectify_grids(mask_roi: torch.Tensor, roi_xyxy, K, t_mm, bank: TemplateBank, scales) -> RectifyGrids:
+    """The resampling of ``rectify`` (module docstring): per scale, the rotation-only homography into
+    the template camera, recentred on the resampled mask's centroid. The grids address the ROI square
+    in grid_sample's [-1, 1] (pixel edges), so they resample any map over that square at any
+    resolution (the ROI maps, the input crop)."""
+    S, c = bank.size, (bank.size - 1) / 2
+    t = np.asarray(t_mm, np.float64)
+    Rv = view_rotation(torch.from_numpy(t)).numpy()
+    x0, y0, x1, y1 = (float(a) for a in roi_xyxy)
+    H = np.asarray(K, np.float64) @ Rv  # template ray (camera of the rectified view) -> image pixel
+    vv, uu = np.meshgrid(np.arange(S, dtype=np.float64), np.arange(S, dtype=np.float64), indexing="ij")
+    P_in = mask_roi.float()[None, None]
+
+    def grid(f_v, du, dv):
+        ray = np.stack([(uu + du - c) / f_v, (vv + dv - c) / f_v, np.ones_like(uu)], -1)
+        pix = ray @ H.T
+        gx = (pix[..., 0] / pix[..., 2] - x0) / (x1 - x0) * 2 - 1
+        gy = (pix[..., 1] / pix[..., 2] - y0) / (y1 - y0) * 2 - 1
+        return torch.from_numpy(np.stack([gx, gy], -1)).float()[None]
+
+    grids = []
+    for sigma in scales:
+        f_v = bank.f_px * float(np.linalg.norm(t)) / bank.z0_mm * float(sigma)
+        g = grid(f_v, 0.0, 0.0)
+        P = _sample(P_in, g)[0]
+        area = P.sum()
+        if float(area) > 1e-6:  # recentre on the centroid, as the templates are
+            du = float((P * torch.from_numpy(uu).float()).sum() / area) - c
+            dv = float((P * torch.from_numpy(vv).float()).sum() / area) - c
+            g = grid(f_v, du, dv)
+        grids.append(g)
+    return RectifyGrids(grids, Rv)
+
+
+def _sample(img: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Bilinear resampling, zeros outside. Shape: img (1, C, h, w), grid (1, S, S, 2) -> (C, S, S)."""
+    return F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+
+
 def rectify(
     mask_roi: torch.Tensor,
     normals_roi: torch.Tensor,
@@ -186,40 +237,83 @@ def rectify(
     Returns:
         P (n_s, S*S) mask, PN (n_s, 3*S*S) mask x allocentric normals (pixel-major), float32.
     """
-    S, c = bank.size, (bank.size - 1) / 2
-    t = np.asarray(t_mm, np.float64)
-    Rv = view_rotation(torch.from_numpy(t)).numpy()
-    x0, y0, x1, y1 = (float(a) for a in roi_xyxy)
-    H = np.asarray(K, np.float64) @ Rv  # template ray (camera of the rectified view) -> image pixel
-    vv, uu = np.meshgrid(np.arange(S, dtype=np.float64), np.arange(S, dtype=np.float64), indexing="ij")
+    return _rectify_maps(mask_roi, normals_roi, rectify_grids(mask_roi, roi_xyxy, K, t_mm, bank, scales))
+
+
+def _rectify_maps(mask_roi, normals_roi, g: RectifyGrids) -> tuple[torch.Tensor, torch.Tensor]:
     P_in = mask_roi.float()[None, None]
     N_in = normals_roi.float().permute(2, 0, 1)[None]
-
-    def sample(img, f_v, du, dv):
-        ray = np.stack([(uu + du - c) / f_v, (vv + dv - c) / f_v, np.ones_like(uu)], -1)
-        pix = ray @ H.T
-        gx = (pix[..., 0] / pix[..., 2] - x0) / (x1 - x0) * 2 - 1  # grid_sample's [-1, 1], pixel edges
-        gy = (pix[..., 1] / pix[..., 2] - y0) / (y1 - y0) * 2 - 1
-        grid = torch.from_numpy(np.stack([gx, gy], -1)).float()[None]
-        return F.grid_sample(img, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
-
     Ps, PNs = [], []
-    for sigma in scales:
-        f_v = bank.f_px * float(np.linalg.norm(t)) / bank.z0_mm * float(sigma)
-        P = sample(P_in, f_v, 0.0, 0.0)[0]
-        area = P.sum()
-        if float(area) > 1e-6:  # recentre on the centroid, as the templates are
-            du = float((P * torch.from_numpy(uu).float()).sum() / area) - c
-            dv = float((P * torch.from_numpy(vv).float()).sum() / area) - c
-            P = sample(P_in, f_v, du, dv)[0]
-            N = sample(N_in, f_v, du, dv)
-        else:
-            N = sample(N_in, f_v, 0.0, 0.0)
-        N = (torch.from_numpy(Rv.T).float() @ N.reshape(3, -1)).reshape(3, S, S)  # allocentric frame
+    for grid in g.grids:
+        P = _sample(P_in, grid)[0]
+        N = _sample(N_in, grid)
+        S = P.shape[-1]
+        N = (torch.from_numpy(g.R_view.T).float() @ N.reshape(3, -1)).reshape(3, S, S)  # allocentric frame
         N = F.normalize(N, dim=0, eps=1e-6)
         Ps.append(P.reshape(-1))
         PNs.append((P[None] * N).permute(1, 2, 0).reshape(-1))
     return torch.stack(Ps), torch.stack(PNs)
+
+
+def rectify_aolp(
+    aolp_cos_sin: torch.Tensor, weight: torch.Tensor, g: RectifyGrids
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A crop's measured AoLP in the template camera on the grids of its maps (``rectify_grids``), as
+    the features ``match_candidates`` correlates with ``BankAoLP``: w cos 4 phi, w sin 4 phi and w.
+
+    The AoLP phi is an angle in the image plane; it is carried into the template camera as the
+    direction (cos phi, sin phi, 0) turned by R_view(t)^T (the ray frame is taken as the camera frame:
+    at the templates' 8 diameters the rays are within a few degrees of the axis). Why 4 phi: the
+    diffuse and specular AoLP differ by pi / 2 and AoLP is pi-periodic, so cos 4 (phi - phi_d) scores
+    both reflections alike, and it is bilinear in (cos 4 phi, sin 4 phi).
+
+    Shape: aolp_cos_sin (2, r, r) (cos 2 phi, sin 2 phi) and weight (r, r) (measured DoLP x valid)
+    over the ROI square -> A (n_s, 2 S*S) [w cos 4 phi | w sin 4 phi], W (n_s, S*S), float32.
+    """
+    img = torch.cat([aolp_cos_sin.float(), weight.float()[None]])[None]
+    As, Ws = [], []
+    for grid in g.grids:
+        z = _sample(img, grid)
+        phi = 0.5 * torch.atan2(z[1], z[0]).reshape(-1)
+        d = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)])
+        d = torch.from_numpy(g.R_view.T).float() @ d
+        phi_t = torch.atan2(d[1], d[0])
+        w = z[2].reshape(-1).clamp_min(0.0)
+        As.append(torch.cat([w * torch.cos(4 * phi_t), w * torch.sin(4 * phi_t)]))
+        Ws.append(w)
+    return torch.stack(As), torch.stack(Ws)
+
+
+class BankAoLP(NamedTuple):
+    """The diffuse AoLP phi_d that each template's normals imply (``polarimetry.inverse_model``, in
+    each view's own ray frames), as the features ``rectify_aolp`` is correlated with.
+
+    cos4: (N, S*S) float32, M cos 4 phi_d; sin4: the same with sin; M the template's mask (0 where the
+    model flags a pixel invalid).
+    """
+
+    cos4: torch.Tensor
+    sin4: torch.Tensor
+
+
+def bank_aolp(bank: TemplateBank, chunk: int = 1024) -> BankAoLP:
+    """``BankAoLP`` of a bank (a few seconds for 10 800 views at 32 px; compute once per bank)."""
+    from polarimetry import inverse_model
+
+    S, c, N = bank.size, (bank.size - 1) / 2, len(bank.mask)
+    cos4, sin4 = torch.zeros(N, S * S), torch.zeros(N, S * S)
+    for a in range(0, N, chunk):
+        b = min(a + chunk, N)
+        K = torch.zeros(b - a, 3, 3, dtype=torch.float64)  # pixel u looks along (u + offset - c) / f
+        K[:, 0, 0] = K[:, 1, 1] = bank.f_px
+        K[:, :2, 2] = torch.from_numpy(c - bank.offset_px[a:b])
+        K[:, 2, 2] = 1.0
+        n = torch.from_numpy(bank.normals[a:b]).double().reshape(-1, S, S, 3)
+        pred, ok = inverse_model(n, 1.5, K=K, return_valid=True)  # phi_d does not depend on eta
+        w = torch.from_numpy(bank.mask[a:b]).double() * ok.reshape(b - a, -1)
+        phi = pred.aolp_d.reshape(b - a, -1)
+        cos4[a:b], sin4[a:b] = (w * torch.cos(4 * phi)).float(), (w * torch.sin(4 * phi)).float()
+    return BankAoLP(cos4, sin4)
 
 
 def match_rotations(
@@ -253,13 +347,23 @@ def match_candidates(
     k: int,
     min_sep_deg: float,
     scales=DEFAULT_SCALES,
+    polar: tuple | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The k best-scoring templates per crop that are pairwise at least ``min_sep_deg`` apart (greedy
     non-maximum suppression in SO(3), best first), for a second stage to choose among: where the maps
     cannot tell turns about an axis apart (the cup without its handle), the k candidates are those turns.
 
-    Shape: as ``match_rotations``, -> R_allo (B, k, 3, 3) float64, score (B, k) float64 (descending; a
-    crop with fewer than k separated templates repeats its last one).
+    ``polar`` = (``bank_aolp(bank)``, aolp_cos_sin (B, 2, r, r), weight (B, r, r)): add to each
+    template's score the measured AoLP's agreement with the one its normals imply, the weighted mean of
+    cos 4 (phi - phi_d) over the template's pixels (``rectify_aolp``; in [-1, 1], weight = measured DoLP
+    x valid). The teacher's maps lose the handle or spout that sets a cup's or teapot's turn, the
+    measured AoLP does not: with it, a candidate within 20 deg of the truth is among the 24 for 87 % of
+    the cup and 56 % of the teapot test crops of ``make teacher-cpu``, against 39 % and 7 % without.
+
+    Shape: as ``match_rotations``, -> R_allo (B, k, 3, 3) float64, score (B, k) float64, best first (a
+    crop with fewer than k separated templates repeats its last one). The score returned is the maps'
+    alone (in [-1, 1]) even with ``polar``, so that a gate on it means the same either way; with
+    ``polar`` the candidates are ranked by the sum, so their map scores need not descend.
     """
     M = torch.from_numpy(bank.mask)  # (N, P), no copy
     NM = torch.from_numpy(bank.normals)  # (N, 3P)
@@ -267,18 +371,31 @@ def match_candidates(
     if B == 0:
         return np.zeros((0, k, 3, 3)), np.zeros((0, k))
     mask_roi, normals_roi = torch.as_tensor(mask_roi), torch.as_tensor(normals_roi)
-    crops = [rectify(mask_roi[i], normals_roi[i], roi_xyxy[i], K[i], t_mm[i], bank, scales) for i in range(B)]
+    grids = [rectify_grids(mask_roi[i], roi_xyxy[i], K[i], t_mm[i], bank, scales) for i in range(B)]
+    crops = [_rectify_maps(mask_roi[i], normals_roi[i], grids[i]) for i in range(B)]
     P = torch.cat([p for p, _ in crops])  # (B n_s, P)
     PN = torch.cat([pn for _, pn in crops])  # (B n_s, 3P)
     # one product per batch: the bank (hundreds of MB) is read once, not once per crop
     inter = M @ P.T  # (N, B n_s)
-    score = (NM @ PN.T) / (M.sum(1, keepdim=True) + P.sum(1)[None] - inter).clamp_min(1.0)
-    score = score.reshape(len(M), B, n_s).amax(2).T.double().numpy()  # (B, N): best over scales
+    maps = (NM @ PN.T) / (M.sum(1, keepdim=True) + P.sum(1)[None] - inter).clamp_min(1.0)
+    rank = maps
+    if polar is not None:
+        feats, aolp_cs, weight = polar
+        meas = [rectify_aolp(aolp_cs[i], weight[i], grids[i]) for i in range(B)]
+        A = torch.cat([a for a, _ in meas])  # (B n_s, 2P)
+        W = torch.cat([w for _, w in meas])  # (B n_s, P)
+        n_px = M.shape[1]
+        agree = feats.cos4 @ A[:, :n_px].T + feats.sin4 @ A[:, n_px:].T
+        rank = maps + agree / (M @ W.T).clamp_min(1e-3)
+    maps = maps.reshape(len(M), B, n_s)
+    best_s = rank.reshape(len(M), B, n_s).argmax(2, keepdim=True)  # each template's best scale
+    score = maps.gather(2, best_s)[..., 0].T.double().numpy()  # (B, N)
+    rank = rank.reshape(len(M), B, n_s).gather(2, best_s)[..., 0].T.double().numpy()
     cos_sep = math.cos(math.radians(min_sep_deg))
     flat = bank.R_allo.reshape(len(M), 9)
     idx = np.zeros((B, k), np.int64)
     for b in range(B):
-        order = np.argsort(-score[b], kind="stable")
+        order = np.argsort(-rank[b], kind="stable")
         alive = np.ones(len(order), bool)
         n = 0
         while n < k and alive.any():
