@@ -137,6 +137,7 @@ def aolp_rot6d(
     out: dict,
     t_site_m: torch.Tensor,
     banks: dict,
+    banks_aolp: dict,
     renderers: dict,
     hulls_m: dict[int, np.ndarray],
     box_fit: BoxFitConfig,
@@ -146,10 +147,13 @@ def aolp_rot6d(
 ):
     """``rotation="aolp"``: the network's rotation and the k best mutually separated templates
     (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term chosen
-    (``training.aolp_refine``). Each candidate is scored at the translation fitted to the input box at
-    its own rotation (``training.boxfit``; SITE's where the fit is refused): the term compares pixels,
-    and SITE's few-pixel and ~5 % depth errors misplace the handle a candidate is judged by. Crops whose
-    best template scores below ``min_score`` keep the network's rotation (their maps match no view).
+    (``training.aolp_refine``). The templates are ranked by the maps' score plus the measured AoLP's
+    agreement with theirs (``match_candidates``' ``polar``; ``banks_aolp`` {obj_id: ``bank_aolp``}), so
+    the candidates hold the turns that the maps cannot tell apart. Each candidate is scored at the
+    translation fitted to the input box at its own rotation (``training.boxfit``; SITE's where the fit is
+    refused): the term compares pixels, and SITE's few-pixel and ~5 % depth errors misplace the handle a
+    candidate is judged by. Crops whose candidates' best map score is below ``min_score`` keep the
+    network's rotation (their maps match no view).
 
     Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer}; hulls_m, box_fit
     as ``box_translation`` -> rot6d (B, 6) float32 (allocentric), chosen from (B,) int64 (-1: the
@@ -157,19 +161,23 @@ def aolp_rot6d(
     """
     from .aolp_refine import aolp_costs
     from .pose import view_rotation
+    from .selfsup import measured_dolp
     from .templates import match_candidates
 
     normals, mask = maps
     roi, K, t_mm, obj = _match_inputs(batch, t_site_m)
     R_net = rot6d_to_matrix(out["rot6d"].detach().double().cpu()).numpy()
     R_allo, chosen = R_net.copy(), np.full(len(obj), -1, np.int64)
+    aolp_cs = batch["aolp"].float().cpu()
+    weight = measured_dolp(batch["stokes"]).cpu() * (batch["valid_in"][:, 0].float().cpu() > 0)
     for oid in np.unique(obj):
         i = np.flatnonzero(obj == oid)
+        polar = (banks_aolp[int(oid)], aolp_cs[i], weight[i])
         cands, scores = match_candidates(
-            banks[int(oid)], mask[i], normals[i], roi[i], K[i], t_mm[i], k, min_sep_deg
+            banks[int(oid)], mask[i], normals[i], roi[i], K[i], t_mm[i], k, min_sep_deg, polar=polar
         )
         for c, b in enumerate(i):
-            if scores[c, 0] < min_score:
+            if scores[c].max() < min_score:
                 continue
             allo = np.concatenate([R_net[b][None], cands[c]])  # (1 + k, 3, 3)
             box, wh = batch["box_xywh"][b].tolist(), tuple(int(v) for v in batch["image_wh"][b])
@@ -357,13 +365,15 @@ def predict(
         hulls_m = model_hulls_m(ds.reader, obj_ids)
     with_templates = rotation in ("template", "aolp")
     banks = template_banks(data_root, obj_ids, template_views, progress) if with_templates else {}
-    renderers = {}
+    renderers, banks_aolp = {}, {}
     if rotation == "aolp":
         from .aolp_refine import AOLP_SPP
         from .diffrender import DiffRenderer
         from .finetune import load_render_mesh  # lazy: finetune imports this module
+        from .templates import bank_aolp
 
         renderers = {o: DiffRenderer(*load_render_mesh(data_root, o), spp=AOLP_SPP) for o in obj_ids}
+        banks_aolp = {o: bank_aolp(banks[o]) for o in obj_ids}
     fit_counts, n_template = dict.fromkeys(FIT_KINDS, 0), 0
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []
@@ -387,7 +397,7 @@ def predict(
             n_template += int(use.sum())
         elif rotation == "aolp":  # the network's or a template's rotation, whichever fits the AoLP best
             rot6d, chosen = aolp_rot6d(
-                maps, batch, out, t_m, banks, renderers, hulls_m, box_fit, template_min_score
+                maps, batch, out, t_m, banks, banks_aolp, renderers, hulls_m, box_fit, template_min_score
             )
             out = {**out, "rot6d": rot6d.to(out["rot6d"].device)}
             R, t_m = decode_pose(out, batch)
