@@ -52,8 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=["net", "template", "aolp"],
         help="net: the network's rotation | template: a teacher's predicted normals and mask matched to "
         "rendered views of the model, where the match scores at least --template-min-score | aolp: the "
-        "network's rotation and the 24 best distinct templates, the one whose rendered normals explain "
-        "the measured AoLP best (README, Teacher protocol)",
+        "network's rotation and the 24 best distinct templates (ranked by the maps and the measured AoLP), "
+        "the one whose rendered normals explain the measured AoLP best (README, Teacher protocol)",
     )
     p.add_argument(
         "--template-min-score",

@@ -382,6 +382,18 @@ class FinetuneConfig(_Section):
         description="the teacher's pseudo-label translation: site (its SITE output) | box (fitted to the "
         "detection box at its rotation, as predict --translation box).",
     )
+    pseudo_rotation: Literal["net", "template", "aolp"] = Field(
+        "net",
+        description="the teacher's pseudo-label rotation: net (its own) | template | aolp (rendered views "
+        "ranked by its maps and the measured AoLP, as predict --rotation).",
+    )
+    pseudo_template_min_score: float = Field(
+        0.45,
+        ge=-1,
+        le=1,
+        description="with pseudo_rotation template or aolp: keep the teacher's own rotation below this "
+        "match score (predict --template-min-score).",
+    )
     iou_lo: float = Field(0.5, ge=0, le=1, description="self-consistency IoU at which lambda_1 is 0.")
     iou_hi: float = Field(0.9, ge=0, le=1, description="self-consistency IoU from which lambda_1 is 1.")
     w_mask: float = Field(

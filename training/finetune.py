@@ -33,12 +33,11 @@ from polar6d.errors import Polar6dError
 
 from . import data as tdata
 from . import selfsup
-from .boxfit import BoxFitConfig, model_hulls_m
 from .checkpoint import CheckpointError, resume_from, rng_state, save_checkpoint, set_rng_state
 from .config import FinetuneConfig, to_dict
 from .losses import total_loss
 from .modalities import assemble_inputs
-from .predict import box_translation, decode_pose, load_model, roi_maps
+from .predict import ROTATIONS, TRANSLATIONS, PoseSolver, decode_pose, load_model, roi_maps
 from .runlog import plot_curves, write_metrics
 from .trainer import DistInfo, pick_device
 
@@ -259,13 +258,17 @@ class Finetuner:
         (``selfsup.mask_coverage``).
         """
         path = self.run_dir / "pseudo_labels.pt"
-        box = self.cfg.pseudo_translation == "box"
+        c = self.cfg
+        # the pose solver the labels were made with: a cache from another setting is rebuilt
+        solver_key = [ROTATIONS.index(c.pseudo_rotation), TRANSLATIONS.index(c.pseudo_translation)]
+        solver_key.append(c.pseudo_template_min_score if c.pseudo_rotation != "net" else 0.0)
         if path.is_file():
             try:
                 pl = torch.load(path, weights_only=True)
-                same = int(pl["n"]) == len(self.ds) and bool(pl.get("box_translation", False)) == box
+                made_with = pl.get("solver", torch.tensor([-1, -1])).tolist()
+                same = int(pl["n"]) == len(self.ds) and made_with == solver_key
                 if same and "cover" in pl:
-                    return {k: v for k, v in pl.items() if k not in ("n", "box_translation")}
+                    return {k: v for k, v in pl.items() if k not in ("n", "solver")}
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
         r, tm = self.res, self.tcfg.model
@@ -276,14 +279,14 @@ class Finetuner:
 
             it = tqdm(loader, desc="pseudo labels", unit="batch", dynamic_ncols=True)
         rows: dict[str, list] = {k: [] for k in ("R", "t_m", "mask", "normals", "rendered", "roi", "frame")}
-        hulls_m = model_hulls_m(self.ds.reader, self.ds.obj_ids) if box else {}
+        solver = PoseSolver(
+            self.data_root, self.ds.reader, self.ds.obj_ids, c.pseudo_rotation, c.pseudo_translation,
+            template_min_score=c.pseudo_template_min_score, progress=self.progress,
+        )  # fmt: skip
         for raw in it:
             batch = assemble_inputs(raw, tm.modality, self.device)
             out = self.teacher(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-            R, t_m = decode_pose(out, batch)
-            if box:
-                R, t_m, _ = box_translation(out, batch, t_m, hulls_m, BoxFitConfig())
-                R, t_m = R.to(self.device), t_m.to(self.device)
+            R, t_m = (a.to(self.device) for a in solver(out, batch))  # as predict would write it
             n, mask = (torch.from_numpy(a) for a in roi_maps(out, r))  # resampled as predict's ROI maps
             rendered, _, _ = self._render(R, t_m, batch["K_crop"], batch["obj_id"], seed=0)
             rows["R"].append(R.float().cpu())
@@ -303,7 +306,8 @@ class Finetuner:
         pl["cover"] = selfsup.mask_coverage(teacher_visible, rendered, pl["keep"])
         pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], self.cfg.iou_lo, self.cfg.iou_hi)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        cache = {**pl, "n": torch.tensor(len(self.ds)), "box_translation": torch.tensor(box)}
+        made_with = torch.tensor(solver_key, dtype=torch.float64)
+        cache = {**pl, "n": torch.tensor(len(self.ds)), "solver": made_with}
         atomic_write_with(path, lambda tmp: torch.save(cache, tmp), suffix=".tmp")
         return pl
 

@@ -222,6 +222,76 @@ def box_translation(
     return allo_to_ego(R_allo, t_out), t_out, kinds
 
 
+class PoseSolver:
+    """A network's output -> pose by ``predict``'s ``rotation`` and ``translation`` choices (module
+    docstring), with what they need built once: the template banks and their AoLP features, the
+    candidates' renderers, the models' hulls. ``predict``'s loop and ``finetune``'s pseudo labels both
+    call it, so a pseudo label is exactly what ``predict`` would write.
+
+    ``counts``: {"translation": {kind: n} (``FIT_KINDS``, "box" only), "template": n (crops whose
+    rotation came from a template)}.
+    """
+
+    def __init__(
+        self,
+        data_root: str | Path,
+        reader,
+        obj_ids: list[int],
+        rotation: str = "net",
+        translation: str = "site",
+        box_fit: BoxFitConfig | None = None,
+        template_views: tuple[int, int] | None = None,
+        template_min_score: float = TEMPLATE_MIN_SCORE,
+        progress: bool = True,
+    ):
+        if translation not in TRANSLATIONS:
+            raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
+        self.rotation, self.translation = rotation, translation
+        self.box_fit, self.template_min_score = box_fit or BoxFitConfig(), float(template_min_score)
+        need_hulls = translation == "box" or rotation == "aolp"
+        self.hulls_m = model_hulls_m(reader, obj_ids) if need_hulls else {}  # metres, as the network's t
+        with_templates = rotation in ("template", "aolp")
+        self.banks = template_banks(data_root, obj_ids, template_views, progress) if with_templates else {}
+        self.renderers, self.banks_aolp = {}, {}
+        if rotation == "aolp":
+            from .aolp_refine import AOLP_SPP
+            from .diffrender import DiffRenderer
+            from .finetune import load_render_mesh  # lazy: finetune imports this module
+            from .templates import bank_aolp
+
+            self.renderers = {o: DiffRenderer(*load_render_mesh(data_root, o), spp=AOLP_SPP) for o in obj_ids}
+            self.banks_aolp = {o: bank_aolp(self.banks[o]) for o in obj_ids}
+        self.counts = {"translation": dict.fromkeys(FIT_KINDS, 0), "template": 0}
+
+    def __call__(self, out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shape: out, batch as ``decode_pose`` (+ out normals, mask for "template" / "aolp"; batch
+        box_xywh, image_wh for "box" / "aolp"; aolp, stokes, valid_in, K_crop, prior_eta for "aolp")
+        -> R_cam_obj (B, 3, 3), t_cam_obj_m (B, 3) float64."""
+        R, t_m = decode_pose(out, batch)
+        if self.rotation != "net":
+            maps = roi_maps(out)
+            if self.rotation == "template":  # the network's rotation where the best template scores low
+                rot6d, score = template_rot6d(maps, batch, t_m, self.banks, return_scores=True)
+                use = torch.from_numpy(score >= self.template_min_score).to(out["rot6d"].device)
+                rot6d = torch.where(use[:, None], rot6d.to(out["rot6d"].device), out["rot6d"].float())
+            else:  # the network's or a template's rotation, whichever fits the AoLP best
+                rot6d, chosen = aolp_rot6d(
+                    maps, batch, out, t_m, self.banks, self.banks_aolp, self.renderers, self.hulls_m,
+                    self.box_fit, self.template_min_score,
+                )  # fmt: skip
+                rot6d, use = rot6d.to(out["rot6d"].device), torch.from_numpy(chosen >= 0)
+            out = {**out, "rot6d": rot6d}
+            R, t_m = decode_pose(out, batch)
+            self.counts["template"] += int(use.sum())
+        if self.translation == "box":
+            R, t_m, kinds = box_translation(out, batch, t_m, self.hulls_m, self.box_fit)
+            for k in kinds:
+                self.counts["translation"][k] += 1
+        return R, t_m
+
+
 def pose_errors(R: torch.Tensor, t_m: torch.Tensor, batch: dict) -> np.ndarray:
     """ADD (ADD-S for objects with symmetries, sym_count > 1) in metres per sample. Shape: -> (B,)."""
     out = []
@@ -335,7 +405,6 @@ def predict(
         raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
     if rotation not in ROTATIONS:
         raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
-    box_fit = box_fit or BoxFitConfig()
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
@@ -360,21 +429,10 @@ def predict(
         labels=labels,
     )
     loader = tdata.build_loader(ds, batch_size, shuffle=False, seed=0, epoch=0, num_workers=workers)
-    hulls_m = {}
-    if translation == "box" or rotation == "aolp":  # metres, as the network's translation
-        hulls_m = model_hulls_m(ds.reader, obj_ids)
-    with_templates = rotation in ("template", "aolp")
-    banks = template_banks(data_root, obj_ids, template_views, progress) if with_templates else {}
-    renderers, banks_aolp = {}, {}
-    if rotation == "aolp":
-        from .aolp_refine import AOLP_SPP
-        from .diffrender import DiffRenderer
-        from .finetune import load_render_mesh  # lazy: finetune imports this module
-        from .templates import bank_aolp
-
-        renderers = {o: DiffRenderer(*load_render_mesh(data_root, o), spp=AOLP_SPP) for o in obj_ids}
-        banks_aolp = {o: bank_aolp(banks[o]) for o in obj_ids}
-    fit_counts, n_template = dict.fromkeys(FIT_KINDS, 0), 0
+    solver = PoseSolver(
+        data_root, ds.reader, obj_ids, rotation, translation, box_fit, template_views, template_min_score,
+        progress,
+    )  # fmt: skip
     with_maps = m.kind == "teacher"  # a student predicts the pose only
     est, rois, normals, masks = [], [], [], []
     it = loader
@@ -386,26 +444,8 @@ def predict(
         t0 = time.perf_counter()
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-        R, t_m = decode_pose(out, batch)
-        maps = roi_maps(out) if with_maps else None  # the teacher's: written to the npz, matched here
-        if rotation == "template":  # the network's rotation where the best template scores low
-            rot6d, score = template_rot6d(maps, batch, t_m, banks, return_scores=True)
-            use = torch.from_numpy(score >= template_min_score).to(out["rot6d"].device)
-            rot6d = rot6d.to(out["rot6d"].device)
-            out = {**out, "rot6d": torch.where(use[:, None], rot6d, out["rot6d"].float())}
-            R, t_m = decode_pose(out, batch)
-            n_template += int(use.sum())
-        elif rotation == "aolp":  # the network's or a template's rotation, whichever fits the AoLP best
-            rot6d, chosen = aolp_rot6d(
-                maps, batch, out, t_m, banks, banks_aolp, renderers, hulls_m, box_fit, template_min_score
-            )
-            out = {**out, "rot6d": rot6d.to(out["rot6d"].device)}
-            R, t_m = decode_pose(out, batch)
-            n_template += int((chosen >= 0).sum())
-        if translation == "box":
-            R, t_m, kinds = box_translation(out, batch, t_m, hulls_m, box_fit)
-            for k in kinds:
-                fit_counts[k] += 1
+        R, t_m = solver(out, batch)
+        maps = roi_maps(out) if with_maps else None  # the teacher's: written to the npz
         dt = (time.perf_counter() - t0) / R.shape[0]
         score = batch.get("score", torch.ones(R.shape[0]))
         c, s = batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu()
@@ -430,8 +470,9 @@ def predict(
                 normals.append(maps[0][i])
                 masks.append(maps[1][i])
     if report is not None and translation == "box":
-        report["translation"] = fit_counts
-    if report is not None and with_templates:
+        report["translation"] = solver.counts["translation"]
+    if report is not None and rotation != "net":
+        n_template = solver.counts["template"]
         report["rotation"] = {"template": n_template, "net": len(est) - n_template}
     out_csv = Path(out_csv)
     if not with_maps:  # poses only: no ROI maps to score (evaluate --roi names the missing file)

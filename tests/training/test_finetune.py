@@ -116,20 +116,26 @@ def test_pseudo_labels_and_the_physics_term_points_to_the_true_pose(setup, tmp_p
         assert torch.all(physics(R_, t_) > at_gt)
 
 
-def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_path):
-    """finetune.pseudo_translation=box: the pseudo poses are predict --translation box's on the same
-    crops, and a cache made with the other setting is not reused."""
+@pytest.mark.parametrize("rotation", ["net", "aolp"])
+def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_path, rotation):
+    """finetune.pseudo_translation=box (with pseudo_rotation net or aolp): the pseudo poses are predict
+    --translation box --rotation ROT's on the same crops, and a cache made with another setting is not
+    reused."""
     captures, dets, teacher, student = setup
     run = tmp_path / "r"
     cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu")
     site = Finetuner(teacher, student, captures, "train", dets, run, cfg, progress=False).pseudo_labels()
-    cfg_box = cfg.model_copy(update={"pseudo_translation": "box"})
+    update = {"pseudo_translation": "box", "pseudo_rotation": rotation, "pseudo_template_min_score": -1.0}
+    cfg_box = cfg.model_copy(update=update)  # -1: every crop's rotation a candidate's (tiny teacher)
     ft = Finetuner(teacher, student, captures, "train", dets, run, cfg_box, progress=False)
     box = ft.pseudo_labels()
     assert not torch.allclose(site["t_m"], box["t_m"])  # the site cache was not taken
-    out = tmp_path / "p.csv"
+    out, report = tmp_path / "p.csv", {}
     predict(teacher, captures, "train", out, detections=dets, labels=False, translation="box", progress=False,
-            min_score=cfg.min_score, best_per_object=cfg.best_per_object)  # fmt: skip
+            rotation=rotation, min_score=cfg.min_score, best_per_object=cfg.best_per_object,
+            template_min_score=-1.0, report=report)  # fmt: skip
+    if rotation == "aolp":
+        assert report["rotation"]["template"] > 0  # some pseudo rotations are the bank's views
     by_key = {(e.scene_id, e.im_id, e.obj_id): e for e in read_bop_results(out)}
     assert len(by_key) == len(ft.ds)
     for i, ref in enumerate(ft.ds.samples):
