@@ -20,12 +20,15 @@ by the maps alone).
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 
 from .diffrender import DiffRenderer
 from .selfsup import measured_aolp, measured_dolp, physics_aolp
 
-__all__ = ["aolp_costs", "AOLP_SPP"]
+__all__ = ["aolp_costs", "refine_locally", "AOLP_SPP"]
 
 AOLP_SPP = 1  # the cost reads the pixel-centre normals and the interior only: no coverage noise to average
 
@@ -53,3 +56,45 @@ def aolp_costs(
         use = out.interior & (batch["valid_in"][i, 0].cpu() > 0)
         cost = physics_aolp(phi, rho, out.normals_cam, K, float(batch["prior_eta"][i]), use)
     return torch.where(use.flatten(1).any(1), cost, torch.ones_like(cost))
+
+
+def refine_locally(
+    cost_of, R_allo: np.ndarray, cost: np.ndarray, top: int, steps_deg
+) -> tuple[np.ndarray, float, int]:
+    """Coordinate descent in SO(3) from the ``top`` lowest-cost candidates: at each step size d, each
+    start moves to the best of its six turns by +-d about the object's x, y and z axes (R S(axis, d))
+    if that lowers its cost; the lowest-cost result wins.
+
+    Why: the candidates are views of a template grid about 10-12 deg apart, and a handle's few pixels
+    judge a rotation that is off by half a grid step nearly as harshly as a wrong turn, so a near-miss
+    of the right view can lose to a wrong view; refined, it wins more often and is closer (README,
+    "Teacher protocol").
+
+    Args:
+        cost_of: callable (n, 3, 3) allocentric rotations -> (n,) costs.
+        R_allo (k, 3, 3), cost (k,): the candidates and their costs.
+
+    Returns: the best rotation (3, 3), its cost, and the index of the candidate it started from.
+    """
+    turns = [_turn(axis, sign * d) for d in steps_deg for axis in range(3) for sign in (1.0, -1.0)]
+    starts = [(float(cost[j]), R_allo[j], int(j)) for j in np.argsort(cost, kind="stable")[:top]]
+    n_dir = 6
+    for s0 in range(0, len(turns), n_dir):  # one step size after the other
+        moved = []
+        for c0, R0, j0 in starts:
+            trial = np.stack([R0 @ S for S in turns[s0 : s0 + n_dir]])
+            c = np.asarray(cost_of(trial), dtype=np.float64)
+            j = int(np.argmin(c))
+            moved.append((float(c[j]), trial[j], j0) if c[j] < c0 else (c0, R0, j0))
+        starts = moved
+    c_best, R_best, j_best = min(starts, key=lambda x: x[0])
+    return R_best, c_best, j_best
+
+
+def _turn(axis: int, deg: float) -> np.ndarray:
+    """Rotation by ``deg`` about coordinate axis ``axis`` (0, 1, 2). Shape: -> (3, 3) float64."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R

@@ -60,6 +60,9 @@ TEMPLATE_MIN_SCORE = 0.45
 # rotation="aolp": template candidates per crop and their least separation (training.aolp_refine)
 AOLP_CANDIDATES = 24
 AOLP_MIN_SEP_DEG = 15.0
+# then the best two are refined locally (aolp_refine.refine_locally) in steps of 5 and 2.5 deg
+AOLP_REFINE_TOP = 2
+AOLP_REFINE_STEPS_DEG = (5.0, 2.5)
 
 
 def template_banks(
@@ -144,6 +147,8 @@ def aolp_rot6d(
     min_score: float,
     k: int = AOLP_CANDIDATES,
     min_sep_deg: float = AOLP_MIN_SEP_DEG,
+    refine_top: int = AOLP_REFINE_TOP,
+    refine_steps_deg: tuple[float, ...] = AOLP_REFINE_STEPS_DEG,
 ):
     """``rotation="aolp"``: the network's rotation and the k best mutually separated templates
     (``training.templates.match_candidates``) of each crop, the one with the lowest AoLP term chosen
@@ -152,14 +157,16 @@ def aolp_rot6d(
     the candidates hold the turns that the maps cannot tell apart. Each candidate is scored at the
     translation fitted to the input box at its own rotation (``training.boxfit``; SITE's where the fit is
     refused): the term compares pixels, and SITE's few-pixel and ~5 % depth errors misplace the handle a
-    candidate is judged by. Crops whose candidates' best map score is below ``min_score`` keep the
-    network's rotation (their maps match no view).
+    candidate is judged by. The ``refine_top`` best are then refined by coordinate descent in steps of
+    ``refine_steps_deg`` (``aolp_refine.refine_locally``; (): the best candidate as it is). Crops whose
+    candidates' best map score is below ``min_score`` keep the network's rotation (their maps match no
+    view).
 
     Shape: as ``template_rot6d``; out rot6d (B, 6); renderers {obj_id: DiffRenderer}; hulls_m, box_fit
     as ``box_translation`` -> rot6d (B, 6) float32 (allocentric), chosen from (B,) int64 (-1: the
-    network's, j: template candidate j).
+    network's, j: template candidate j; refined or not).
     """
-    from .aolp_refine import aolp_costs
+    from .aolp_refine import aolp_costs, refine_locally
     from .pose import view_rotation
     from .selfsup import measured_dolp
     from .templates import match_candidates
@@ -181,17 +188,20 @@ def aolp_rot6d(
                 continue
             allo = np.concatenate([R_net[b][None], cands[c]])  # (1 + k, 3, 3)
             box, wh = batch["box_xywh"][b].tolist(), tuple(int(v) for v in batch["image_wh"][b])
-            t_fit = np.stack(
-                [
-                    fit_translation_to_box(Ra, t_mm[b] / 1e3, box, hulls_m[int(oid)], K[b], box_fit, wh)[0]
-                    for Ra in allo
-                ]
-            )
-            Rv = view_rotation(torch.from_numpy(t_fit)).numpy()  # (1 + k, 3, 3)
-            R_cam = torch.from_numpy(Rv @ allo)
-            cost = aolp_costs(renderers[int(oid)], R_cam, torch.from_numpy(t_fit * 1e3), batch, int(b))
-            j = int(torch.argmin(cost))
-            R_allo[b], chosen[b] = allo[j], j - 1
+
+            def cost_of(R_a: np.ndarray, b=int(b), oid=int(oid), box=box, wh=wh) -> np.ndarray:
+                t_fit = np.stack(
+                    [
+                        fit_translation_to_box(Ra, t_mm[b] / 1e3, box, hulls_m[oid], K[b], box_fit, wh)[0]
+                        for Ra in R_a
+                    ]
+                )
+                R_cam = torch.from_numpy(view_rotation(torch.from_numpy(t_fit)).numpy() @ R_a)
+                return aolp_costs(renderers[oid], R_cam, torch.from_numpy(t_fit * 1e3), batch, b).numpy()
+
+            cost = cost_of(allo)
+            R_allo[b], _, j = refine_locally(cost_of, allo, cost, refine_top, refine_steps_deg)
+            chosen[b] = j - 1
     return matrix_to_rot6d(torch.from_numpy(R_allo)).float(), chosen
 
 

@@ -92,3 +92,28 @@ def test_the_measured_aolp_ranks_a_view_near_the_true_one_first(box_crop):
     symmetries = [np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])]
     err = min(re(R_c[0, 0] @ S_sym, R_allo) for S_sym in symmetries)
     assert err < 15.0  # the grid: 200 directions ~14 deg apart, in-plane angles 15 deg
+
+
+def test_refine_locally_descends_towards_the_minimum_and_keeps_a_minimum():
+    """refine_locally with a closed-form cost (the geodesic angle to a target rotation): from a start
+    4.3 deg off the target it ends closer (each step size moves at most once per start), remembers which
+    start it came from, and leaves a start that is already the minimum where it is."""
+    from eval.metrics import re
+    from training.aolp_refine import refine_locally
+
+    target = _rot([0.3, -0.5, 0.8], 70)
+    near = target @ _rot([1, 0, 0], 4.0) @ _rot([0, 0, 1], 1.5)
+    far = target @ _rot([0, 1, 0], 90)
+    R0 = np.stack([far, near])
+
+    def cost_of(R):
+        return np.array([re(r, target) for r in R])
+
+    R, c, j = refine_locally(cost_of, R0, cost_of(R0), 2, (5.0, 2.5))
+    assert j == 1 and c == pytest.approx(re(R, target)) and c < 0.5 * re(near, target)
+    R1 = np.stack([target, far])
+    R, c, j = refine_locally(cost_of, R1, cost_of(R1), 2, (5.0, 2.5))
+    np.testing.assert_allclose(R, target)
+    assert j == 0 and c == pytest.approx(0.0, abs=1e-6)
+    R, c, j = refine_locally(cost_of, R0, cost_of(R0), 2, ())  # no steps: the best candidate as it is
+    np.testing.assert_allclose(R, near)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from datagen import layout
+from eval.metrics import re
 from eval.results import check_roi_alignment, read_bop_results, read_roi_npz, roi_npz_path
 from polar6d.cli import main as cli_main
 from training.checkpoint import load_checkpoint, save_checkpoint
@@ -205,8 +206,9 @@ def test_predict_rotation_template_keeps_the_translation_and_picks_bank_views(tr
 
 def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(trained, tmp_path):
     """Every crop's rotation is the network's or one of the bank's views, whichever has the lowest AoLP
-    term (training.aolp_refine) at the translation fitted to the box at its rotation; SITE's translation
-    stays in the output; a score no match reaches keeps the network's rotation."""
+    term (training.aolp_refine) at the translation fitted to the box at its rotation, refined by a few
+    degrees; SITE's translation stays in the output; a score no match reaches keeps the network's
+    rotation."""
     from training.aolp_refine import aolp_costs
     from training.boxfit import fit_translation_to_box, model_hulls_m
     from training.data import PoseDataset, build_loader
@@ -240,9 +242,10 @@ def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(traine
         )
         np.testing.assert_allclose(y.t_mm, x.t_mm, atol=1e-9)  # SITE's translation stays
         Rv = view_rotation(torch.from_numpy(y.t_mm)).numpy()
-        from_bank = np.abs(bank - Rv.T @ y.R).max(axis=(1, 2)).min() < 1e-5
-        assert from_bank or np.abs(y.R - x.R).max() < 1e-6
-        if from_bank:  # the chosen view explains the AoLP at least as well as the network's rotation,
+        # a bank view or the network's rotation, refined by at most a 5 and a 2.5 deg turn
+        near_bank = min(re(B, Rv.T @ y.R) for B in bank) < 7.5 + 1e-3
+        assert near_bank or re(y.R, x.R) < 7.5 + 1e-3
+        if re(y.R, x.R) > 1e-6:  # the chosen rotation explains the AoLP at least as well as the network's,
             # each scored at the translation fitted to the input box at its own rotation
             if y.obj_id not in renderers:
                 renderers[y.obj_id] = DiffRenderer(*load_render_mesh(root, y.obj_id), spp=1)
