@@ -80,12 +80,13 @@ def refine_locally(
     starts = [(float(cost[j]), R_allo[j], int(j)) for j in np.argsort(cost, kind="stable")[:top]]
     n_dir = 6
     for s0 in range(0, len(turns), n_dir):  # one step size after the other
+        # every start's six turns in one call: a render call costs more than its few extra views
+        trial = np.stack([R0 @ S for _, R0, _ in starts for S in turns[s0 : s0 + n_dir]])
+        c = np.asarray(cost_of(trial), dtype=np.float64).reshape(len(starts), n_dir)
         moved = []
-        for c0, R0, j0 in starts:
-            trial = np.stack([R0 @ S for S in turns[s0 : s0 + n_dir]])
-            c = np.asarray(cost_of(trial), dtype=np.float64)
-            j = int(np.argmin(c))
-            moved.append((float(c[j]), trial[j], j0) if c[j] < c0 else (c0, R0, j0))
+        for (c0, R0, j0), c_k, T_k in zip(starts, c, trial.reshape(len(starts), n_dir, 3, 3), strict=True):
+            j = int(np.argmin(c_k))
+            moved.append((float(c_k[j]), T_k[j], j0) if c_k[j] < c0 else (c0, R0, j0))
         starts = moved
     c_best, R_best, j_best = min(starts, key=lambda x: x[0])
     return R_best, c_best, j_best
