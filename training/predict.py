@@ -60,9 +60,9 @@ TEMPLATE_MIN_SCORE = 0.45
 # rotation="aolp": template candidates per crop and their least separation (training.aolp_refine)
 AOLP_CANDIDATES = 24
 AOLP_MIN_SEP_DEG = 15.0
-# then the best two are refined locally (aolp_refine.refine_locally) in steps of 5 and 2.5 deg
+# then the best two are refined locally (aolp_refine.refine_locally) in steps of 5, 2.5 and 1.25 deg
 AOLP_REFINE_TOP = 2
-AOLP_REFINE_STEPS_DEG = (5.0, 2.5)
+AOLP_REFINE_STEPS_DEG = (5.0, 2.5, 1.25)
 
 
 def template_banks(

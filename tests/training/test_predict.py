@@ -242,9 +242,9 @@ def test_predict_rotation_aolp_picks_the_candidate_the_aolp_explains_best(traine
         )
         np.testing.assert_allclose(y.t_mm, x.t_mm, atol=1e-9)  # SITE's translation stays
         Rv = view_rotation(torch.from_numpy(y.t_mm)).numpy()
-        # a bank view or the network's rotation, refined by at most a 5 and a 2.5 deg turn
-        near_bank = min(re(B, Rv.T @ y.R) for B in bank) < 7.5 + 1e-3
-        assert near_bank or re(y.R, x.R) < 7.5 + 1e-3
+        # a bank view or the network's rotation, refined by at most a 5, a 2.5 and a 1.25 deg turn
+        near_bank = min(re(B, Rv.T @ y.R) for B in bank) < 8.75 + 1e-3
+        assert near_bank or re(y.R, x.R) < 8.75 + 1e-3
         if re(y.R, x.R) > 1e-6:  # the chosen rotation explains the AoLP at least as well as the network's,
             # each scored at the translation fitted to the input box at its own rotation
             if y.obj_id not in renderers:
