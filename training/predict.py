@@ -5,7 +5,9 @@ Pose decoding: R_allo = GramSchmidt(rot6d); t = SITE^-1(dx, dy, z; the frame's K
 object's diameter); R_cam_obj = R_view(t) R_allo (``training.pose``). With ``rotation="template"``
 (a teacher), R_allo is instead the best match of the predicted normals and mask in a bank of rendered
 views of the model (``training.templates``); with ``rotation="aolp"``, whichever of the network's
-rotation and the best distinct templates explains the measured AoLP best (``training.aolp_refine``).
+rotation and the best distinct templates (ranked by the maps and the measured AoLP) explains the
+measured AoLP best, refined by a few degrees (``aolp_rot6d``, ``training.aolp_refine``).
+``PoseSolver`` holds these choices for ``predict`` and for ``finetune``'s pseudo labels.
 With ``translation="box"``, t is then fitted to the input
 box at R_allo (``training.boxfit``), SITE's t where the fit is refused. The CSV holds R_cam_obj
 row-major and t in mm; the ROI npz the predicted normals and mask probability resampled to 64 x 64
