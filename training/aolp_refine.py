@@ -25,6 +25,8 @@ import math
 import numpy as np
 import torch
 
+from eval.symmetry import axis_angle_matrix
+
 from .diffrender import DiffRenderer
 from .selfsup import measured_aolp, measured_dolp, physics_aolp
 
@@ -76,26 +78,18 @@ def refine_locally(
 
     Returns: the best rotation (3, 3), its cost, and the index of the candidate it started from.
     """
-    turns = [_turn(axis, sign * d) for d in steps_deg for axis in range(3) for sign in (1.0, -1.0)]
     starts = [(float(cost[j]), R_allo[j], int(j)) for j in np.argsort(cost, kind="stable")[:top]]
-    n_dir = 6
-    for s0 in range(0, len(turns), n_dir):  # one step size after the other
+    for d in steps_deg:  # one step size after the other
+        turns = [
+            axis_angle_matrix(axis, sign * math.radians(d)) for axis in np.eye(3) for sign in (1.0, -1.0)
+        ]
         # every start's six turns in one call: a render call costs more than its few extra views
-        trial = np.stack([R0 @ S for _, R0, _ in starts for S in turns[s0 : s0 + n_dir]])
-        c = np.asarray(cost_of(trial), dtype=np.float64).reshape(len(starts), n_dir)
+        trial = np.stack([[R0 @ S for S in turns] for _, R0, _ in starts])  # (starts, 6, 3, 3)
+        c = np.asarray(cost_of(trial.reshape(-1, 3, 3)), dtype=np.float64).reshape(len(starts), len(turns))
         moved = []
-        for (c0, R0, j0), c_k, T_k in zip(starts, c, trial.reshape(len(starts), n_dir, 3, 3), strict=True):
+        for (c0, R0, j0), c_k, T_k in zip(starts, c, trial, strict=True):
             j = int(np.argmin(c_k))
             moved.append((float(c_k[j]), T_k[j], j0) if c_k[j] < c0 else (c0, R0, j0))
         starts = moved
     c_best, R_best, j_best = min(starts, key=lambda x: x[0])
     return R_best, c_best, j_best
-
-
-def _turn(axis: int, deg: float) -> np.ndarray:
-    """Rotation by ``deg`` about coordinate axis ``axis`` (0, 1, 2). Shape: -> (3, 3) float64."""
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
