@@ -234,6 +234,15 @@ def box_translation(
     return allo_to_ego(R_allo, t_out), t_out, kinds
 
 
+def check_pose_choices(rotation: str, translation: str) -> None:
+    """ValueError naming the argument unless rotation is in ``ROTATIONS`` and translation in
+    ``TRANSLATIONS``."""
+    if translation not in TRANSLATIONS:
+        raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
+    if rotation not in ROTATIONS:
+        raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
+
+
 class PoseSolver:
     """A network's output -> pose by ``predict``'s ``rotation`` and ``translation`` choices (module
     docstring), with what they need built once: the template banks and their AoLP features, the
@@ -256,10 +265,7 @@ class PoseSolver:
         template_min_score: float = TEMPLATE_MIN_SCORE,
         progress: bool = True,
     ):
-        if translation not in TRANSLATIONS:
-            raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
-        if rotation not in ROTATIONS:
-            raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
+        check_pose_choices(rotation, translation)
         self.rotation, self.translation = rotation, translation
         self.box_fit, self.template_min_score = box_fit or BoxFitConfig(), float(template_min_score)
         need_hulls = translation == "box" or rotation == "aolp"
@@ -277,13 +283,14 @@ class PoseSolver:
             self.banks_aolp = {o: bank_aolp(self.banks[o]) for o in obj_ids}
         self.counts = {"translation": dict.fromkeys(FIT_KINDS, 0), "template": 0}
 
-    def __call__(self, out: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def __call__(self, out: dict, batch: dict, maps=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Shape: out, batch as ``decode_pose`` (+ out normals, mask for "template" / "aolp"; batch
-        box_xywh, image_wh for "box" / "aolp"; aolp, stokes, valid_in, K_crop, prior_eta for "aolp")
+        box_xywh, image_wh for "box" / "aolp"; aolp, stokes, valid_in, K_crop, prior_eta for "aolp");
+        maps: ``roi_maps(out)`` if the caller has them already (computed here when needed)
         -> R_cam_obj (B, 3, 3), t_cam_obj_m (B, 3) float64."""
         R, t_m = decode_pose(out, batch)
         if self.rotation != "net":
-            maps = roi_maps(out)
+            maps = roi_maps(out) if maps is None else maps
             if self.rotation == "template":  # the network's rotation where the best template scores low
                 rot6d, score = template_rot6d(maps, batch, t_m, self.banks, return_scores=True)
                 use = torch.from_numpy(score >= self.template_min_score).to(out["rot6d"].device)
@@ -413,10 +420,7 @@ def predict(
     Returns the number of estimates written. The files are written atomically after all
     predictions succeeded, so a failure leaves no partial output.
     """
-    if translation not in TRANSLATIONS:
-        raise ValueError(f"translation: must be one of {TRANSLATIONS}, got {translation!r}")
-    if rotation not in ROTATIONS:
-        raise ValueError(f"rotation: must be one of {ROTATIONS}, got {rotation!r}")
+    check_pose_choices(rotation, translation)  # before the checkpoint is loaded
     dev = torch.device(device)
     model, cfg, ckpt = load_model(checkpoint, dev)
     m = cfg.model
@@ -456,8 +460,8 @@ def predict(
         t0 = time.perf_counter()
         batch = assemble_inputs(raw, m.modality, dev)
         out = model(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-        R, t_m = solver(out, batch)
-        maps = roi_maps(out) if with_maps else None  # the teacher's: written to the npz
+        maps = roi_maps(out) if with_maps else None  # the teacher's: written to the npz and matched
+        R, t_m = solver(out, batch, maps)
         dt = (time.perf_counter() - t0) / R.shape[0]
         score = batch.get("score", torch.ones(R.shape[0]))
         c, s = batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu()
