@@ -387,10 +387,10 @@ def match_candidates(
         n_px = M.shape[1]
         agree = feats.cos4 @ A[:, :n_px].T + feats.sin4 @ A[:, n_px:].T
         rank = maps + agree / (M @ W.T).clamp_min(1e-3)
-    maps = maps.reshape(len(M), B, n_s)
-    best_s = rank.reshape(len(M), B, n_s).argmax(2, keepdim=True)  # each template's best scale
+    maps, rank = maps.reshape(len(M), B, n_s), rank.reshape(len(M), B, n_s)
+    best_s = rank.argmax(2, keepdim=True)  # each template's best scale
     score = maps.gather(2, best_s)[..., 0].T.double().numpy()  # (B, N)
-    rank = rank.reshape(len(M), B, n_s).gather(2, best_s)[..., 0].T.double().numpy()
+    rank = rank.gather(2, best_s)[..., 0].T.double().numpy()
     cos_sep = math.cos(math.radians(min_sep_deg))
     flat = bank.R_allo.reshape(len(M), 9)
     idx = np.zeros((B, k), np.int64)
