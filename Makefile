@@ -48,14 +48,15 @@ lock: setup
 # (default box: fitted to the input box at the predicted rotation; site: the network's);
 # ROTATION=aolp|template|net: predict's rotation (default aolp: the network's or one of the rendered
 # views ranked by the predicted normals and mask and the measured AoLP, whichever explains the AoLP
-# best; template: the best view by the maps alone; net: the network's everywhere).
+# best; template: the best view by the maps alone; net: the network's everywhere). MODALITY=rgb
+# defaults to template, so that the rgb row of Table 1 reads no polarisation at test time either.
 OUT        ?=
 MODALITY   ?= polrgb+phyn
 NORMALS    ?= 1
 SEED       ?= 0
 PRETRAINED ?= 0
 TRANSLATION ?=
-ROTATION    ?= aolp
+ROTATION    ?= $(if $(filter rgb,$(MODALITY)),template,aolp)
 TEACHER_FLAGS = --preset cpu-small --modality $(MODALITY) --seed $(SEED) \
   $(if $(filter 0,$(NORMALS)),--no-normals,) \
   $(if $(filter 1,$(PRETRAINED)),--set model.backbone=efficientnet_lite0 --set model.pretrained_path=auto,)
