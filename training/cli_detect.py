@@ -43,6 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "none = random, or a Lite0 state_dict file",
     )
     t.add_argument("--source", choices=["pol", "raw"], default=None, help="inputs from pol/ or raw/ mosaics")
+    t.add_argument(
+        "--background",
+        type=float,
+        default=None,
+        metavar="P",
+        help="share of training frames with a procedural background behind the objects (the preset's)",
+    )
     t.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = sub.add_parser(
@@ -81,7 +88,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _overrides(args) -> dict:
     ov = {}
-    for flag in ("steps", "batch_size", "lr", "seed", "threads", "workers", "source"):
+    for flag in ("steps", "batch_size", "lr", "seed", "threads", "workers", "source", "background"):
         v = getattr(args, flag)
         if v is not None:
             ov[flag] = v

@@ -35,7 +35,8 @@ def tiny(tmp_path_factory):
 @pytest.fixture(scope="module")
 def trained(tiny, tmp_path_factory):
     run = tmp_path_factory.mktemp("det_run")
-    DetectTrainer(resolve("tiny", {"pretrained": None}), tiny, run, progress=False).fit()
+    # half the frames on a procedural background: the resume test below covers its draws too
+    DetectTrainer(resolve("tiny", {"pretrained": None, "background": 0.5}), tiny, run, progress=False).fit()
     return run
 
 
@@ -196,11 +197,12 @@ def test_run_folder_checkpoints_and_resume_equals_uninterrupted(tiny, trained, t
         "step"
     ] in (2, 4)
     run = tmp_path / "run"
-    DetectTrainer(resolve("tiny", {"pretrained": None}), tiny, run, stop_after=2, progress=False).fit()
+    cfg = resolve("tiny", {"pretrained": None, "background": 0.5})
+    DetectTrainer(cfg, tiny, run, stop_after=2, progress=False).fit()
     assert load_detector_state(run / "checkpoints" / "last.pt")["step"] == 2
     DetectTrainer(None, tiny, run, resume=True, progress=False).fit()
     resumed = load_detector_state(run / "checkpoints" / "last.pt")
-    assert resumed["step"] == 4
+    assert resumed["step"] == 4 and resumed["config"]["background"] == 0.5
     for k, v in full["model"].items():
         torch.testing.assert_close(resumed["model"][k], v, msg=k)
 

@@ -14,7 +14,10 @@ target narrower than 1 px (a one-pixel-wide sliver: w = 0) is widened symmetrica
 Training augmentation (each draw from ``np.random.default_rng([seed, epoch, index])``): a horizontal
 flip (S2 negated: a mirror about the vertical axis maps AoLP phi to pi - phi) and
 ``training.augment.augment_stokes`` (per-colour gain, tone curve, blur, intensity noise: the same
-physically consistent changes the teacher trains with).
+physically consistent changes the teacher trains with). With ``p_background`` > 0, that share of the
+draws also replaces every pixel outside the labelled objects' visible masks by a procedural surface
+(``training.background.paste_background``), so that the detector does not learn the training set's
+table and room as the only "not an object".
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from torch.utils.data import Dataset
 from datagen.reader import DatasetReader
 
 from ..augment import AugmentConfig, augment_stokes
+from ..background import BackgroundConfig, paste_background
 from .model import detector_input
 
 __all__ = ["DetectionDataset", "xywh_to_xyxy", "xyxy_to_xywh", "collate_frames", "SOURCES"]
@@ -67,6 +71,7 @@ class DetectionDataset(Dataset):
         source: "pol" or "raw".
         min_visib_fract: instances below it are not targets.
         seed: base of the augmentation draws.
+        p_background: share of training draws with a procedural background behind the objects.
     """
 
     def __init__(
@@ -81,6 +86,8 @@ class DetectionDataset(Dataset):
         seed: int = 0,
         augment: AugmentConfig | None = None,
         hflip: bool = True,
+        p_background: float = 0.0,
+        background: BackgroundConfig | None = None,
     ):
         if source not in SOURCES:
             raise ValueError(f"source: '{source}' unknown, expected one of {SOURCES}")
@@ -98,6 +105,10 @@ class DetectionDataset(Dataset):
         self.min_visib_fract, self.seed, self.epoch = float(min_visib_fract), int(seed), 0
         self.augment = (augment or AugmentConfig()) if train else None
         self.hflip = bool(hflip) and self.train
+        if not 0.0 <= p_background <= 1.0:
+            raise ValueError(f"p_background: expected a probability in [0, 1], got {p_background}")
+        self.p_background = float(p_background) if self.train else 0.0
+        self.background = background or BackgroundConfig()
         self.camera_model = None
         if source == "raw":
             self.camera_model = self.reader.sensor_camera()
@@ -133,6 +144,15 @@ class DetectionDataset(Dataset):
             b[:, lo], b[:, hi] = c - half, c + half
         return b, np.asarray(labels, np.int64)
 
+    def object_pixels(self, scene_id: int, im_id: int) -> np.ndarray | None:
+        """Union of the visible masks of every annotated instance (targets or not); None without
+        annotations. Shape: (H, W) bool."""
+        gts = _gt_of(self.reader, self.split, scene_id, im_id)
+        if not gts:
+            return None
+        masks = [self.reader.mask_visib(self.split, scene_id, im_id, k) > 0 for k in range(len(gts))]
+        return np.logical_or.reduce(masks)
+
     def __getitem__(self, i: int) -> dict:
         sid, iid = self.frames[i]
         S = self.stokes(sid, iid)  # (3, H, W, C)
@@ -140,7 +160,12 @@ class DetectionDataset(Dataset):
         W = S.shape[2]
         if self.train:
             rng = np.random.default_rng([self.seed, self.epoch, i])
-            if self.hflip and rng.random() < 0.5:
+            flip = self.hflip and rng.random() < 0.5
+            if self.p_background > 0 and rng.random() < self.p_background:
+                keep = self.object_pixels(sid, iid)
+                if keep is not None:
+                    S = paste_background(S, keep, rng, self.background)
+            if flip:
                 S = S[:, :, ::-1].copy()
                 S[2] = -S[2]
                 boxes = np.stack([W - 1 - boxes[:, 2], boxes[:, 1], W - 1 - boxes[:, 0], boxes[:, 3]], 1)

@@ -65,6 +65,8 @@ class DetectTrainConfig:
     objects: list[int] | None = None
     source: str = "pol"
     augment: bool = True
+    background: float = 0.0
+    """share of training frames drawn on a procedural background (training/background.py)"""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -226,7 +228,12 @@ class DetectTrainer:
         mcfg = DetectorConfig.from_dict(cfg.model)
         kw = dict(obj_ids=cfg.objects, inputs=mcfg.inputs, source=cfg.source)
         self.train_set = DetectionDataset(
-            self.data_root, cfg.train_split, train=cfg.augment, seed=cfg.seed, **kw
+            self.data_root,
+            cfg.train_split,
+            train=cfg.augment,
+            seed=cfg.seed,
+            p_background=cfg.background,
+            **kw,
         )
         self.obj_ids = list(self.train_set.obj_ids)
         if state is not None and [int(o) for o in state["obj_ids"]] != self.obj_ids:
