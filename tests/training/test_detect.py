@@ -309,6 +309,7 @@ def test_bad_input_is_one_line_exit_2(tiny, trained, tmp_path, capsys):
         ),
         (f"detect predict --checkpoint {tmp_path}/none.pt --data {tiny} --split val --out {out}", "none.pt"),
         (f"{train} {tmp_path}/r --preset tiny --pretrained none --batch-size 99", "exceeds"),
+        (f"{train} {tmp_path}/r --preset tiny --background 1.5", "background: a share of frames"),
         (f"detect train --data {tmp_path}/missing --out {tmp_path}/r2", "missing"),
         (f"{train} {trained} --preset tiny", "--resume"),  # a finished run is not overwritten
         (f"{train} {tmp_path}/r3 --resume", "nothing to resume"),

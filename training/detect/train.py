@@ -129,6 +129,8 @@ def from_dict(d: dict) -> DetectTrainConfig:
     for k in ("steps", "batch_size", "log_every", "ckpt_every"):
         if getattr(cfg, k) < 1:
             raise ValueError(f"{k}: must be >= 1, got {getattr(cfg, k)}")
+    if not 0.0 <= cfg.background <= 1.0:
+        raise ValueError(f"background: a share of frames in [0, 1], got {cfg.background}")
     return cfg
 
 
