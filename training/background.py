@@ -5,7 +5,8 @@ a wooden table, an environment map); a capture shows them on paper, in front of 
 detector trained on the former learns the wood as "not an object" and nothing about other
 surroundings. ``paste_background`` keeps the pixels of the labelled objects (the union of their
 visible masks) and replaces every other pixel by a random surface, so that the only thing common to
-all backgrounds is that they are not one of the objects.
+all backgrounds is that they are not one of the objects. (Measured at the detector presets' budget
+it did not help: docs/detect.md; so it is opt-in, ``detect train --background P``.)
 
 A background is linear Stokes light (3, H, W, C), drawn as:
 
