@@ -399,8 +399,12 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
-        if self.validated_step is None:  # a run shorter than an epoch still gets a best.pt; saved, so
-            self._validate_and_keep_best()  # rerunning a finished run does not pick its last step anew
+        finished = self.step >= self.total_steps
+        if self.validated_step is None or (finished and self.validated_step != self.step):
+            # the schedule's last weights compete too (val_every need not divide its length), and a run
+            # shorter than an epoch still gets a best.pt; validated_step is saved, so rerunning a
+            # finished run does not pick anew
+            self._validate_and_keep_best()
         self.save("last.pt")
         refit = None
         if t.head_refit_steps and self.step >= self.total_steps and not self._stopped():

@@ -261,13 +261,16 @@ def test_objects_subset_and_gradient_norms_are_logged(data, tmp_path, capsys):
 
 
 def test_rerunning_a_finished_run_keeps_its_best_checkpoint(data, tmp_path):
-    # val every 2 steps of 5: steps 2 and 4 compete for best.pt, the final step 5 does not
+    # val every 2 steps of 5: steps 2, 4 and the final step 5 compete for best.pt
     cfg = _cfg(**{"train.max_steps": 5, "train.val_every": 2})
     Trainer(cfg, data, tmp_path / "run", progress=False).fit()
     ckpts = tmp_path / "run" / "checkpoints"
     best = (ckpts / "best.pt").read_bytes()
-    assert load_checkpoint(ckpts / "last.pt")["validated_step"] == 4
-    assert load_checkpoint(ckpts / "best.pt")["step"] in (2, 4)
+    assert load_checkpoint(ckpts / "last.pt")["validated_step"] == 5
+    recs = map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
+    val_steps = [r["step"] for r in recs if "val_add_s_recall" in r]
+    assert val_steps == [2, 4, 5], val_steps
+    assert load_checkpoint(ckpts / "best.pt")["step"] in (2, 4, 5)
     again = Trainer(_cfg(**{"train.max_steps": 5, "train.val_every": 2}), data, tmp_path / "run", resume=True)
     again.progress = False
     again.fit()
