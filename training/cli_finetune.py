@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from .config import FinetuneConfig, field_help
@@ -60,7 +61,17 @@ def _config(args, resume_cfg: dict | None) -> FinetuneConfig:
     return FinetuneConfig(**merged)
 
 
+def passive_openmp_workers(environ=os.environ) -> None:
+    """``OMP_WAIT_POLICY=PASSIVE`` unless the caller set a policy; only takes effect before torch is
+    imported (libgomp reads it when it loads). Why: a fine-tuning step alternates torch's OpenMP pool
+    with Dr.Jit's thread pool, and torch's idle workers spin by default. Alone on a 2-core machine that
+    costs nothing, but with a second such process on the cores each ran 100 steps in 399 s instead of
+    31 s; passive workers: 44 s each, and 31 s alone (measured, docs/selfsup.md)."""
+    environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def run(args) -> int:
+    passive_openmp_workers()
     from polar6d.cli import UserError
 
     from .checkpoint import load_checkpoint

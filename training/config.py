@@ -429,7 +429,10 @@ class FinetuneConfig(_Section):
     log_every: int = Field(10, ge=1, description="write metrics.jsonl / TensorBoard every N steps.")
     ckpt_every: int = Field(100, ge=1, description="write checkpoints/last.pt every N steps.")
     workers: int = Field(0, ge=0, description="DataLoader worker processes.")
-    threads: int = Field(0, ge=0, description="torch CPU threads (0 = leave torch's default).")
+    threads: int = Field(
+        0, ge=0,
+        description="CPU threads of torch and of Dr.Jit's renderer (0 = their defaults: one per core).",
+    )  # fmt: skip
     device: Device = Field("auto", description="cpu | cuda | auto (cuda when available).")
 
     @model_validator(mode="after")

@@ -57,6 +57,15 @@ class _Indexed(tdata.PoseDataset):
         return {**super().__getitem__(i), "index": np.int64(i)}
 
 
+def set_cpu_threads(n: int) -> None:
+    """Use ``n`` CPU threads both for torch's operators and for Dr.Jit's kernels (the renderer): the
+    two pools share the process, and ``finetune.threads`` limits the run as a whole."""
+    import drjit as dr
+
+    torch.set_num_threads(n)
+    dr.set_thread_count(n)
+
+
 def load_render_mesh(root: str | Path, obj_id: int):
     """(vertices mm (V, 3), faces (F, 3), vertex normals (V, 3)) of a dataset model, for a
     ``DiffRenderer``; a missing or unreadable file is a FinetuneError naming it."""
@@ -118,7 +127,7 @@ class Finetuner:
         self.cfg = cfg = cfg or FinetuneConfig()
         self.device = pick_device(cfg.device, DistInfo(), "finetune.device")
         if cfg.threads:
-            torch.set_num_threads(cfg.threads)
+            set_cpu_threads(cfg.threads)
 
         self.teacher, self.tcfg, tck = load_model(teacher, self.device)
         if self.tcfg.model.kind != "teacher":
@@ -442,6 +451,7 @@ class Finetuner:
         steps_per_epoch = len(self.ds) // c.batch_size
         last: dict = {}
         acc: dict[str, list[float]] = {}
+        t_window, steps_window = time.perf_counter(), 0
         try:
             while self.step < c.steps:
                 epoch, start = divmod(self.step, steps_per_epoch)
@@ -459,9 +469,12 @@ class Finetuner:
                     if bar is not None:
                         bar.update(1)
                         bar.set_postfix(loss=f"{last['loss']:.4f}")
+                    steps_window += 1
                     if self.step % c.log_every == 0 or self.step == c.steps:
-                        self._log({k: float(np.mean(v)) for k, v in acc.items()}, step=self.step)
-                        acc = {}
+                        rec = {k: float(np.mean(v)) for k, v in acc.items()}
+                        rec["s_per_step"] = (time.perf_counter() - t_window) / steps_window
+                        self._log(rec, step=self.step)
+                        acc, t_window, steps_window = {}, time.perf_counter(), 0
                     if self.step % c.ckpt_every == 0:
                         self.save("last.pt")
                     if self.step >= c.steps or (self.step % steps_per_epoch) == 0:

@@ -2,7 +2,10 @@
 a student checkpoint predict reads, and refuses bad inputs with one line and nothing written."""
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -224,3 +227,37 @@ def test_mask_term_skips_a_sample_whose_teacher_mask_is_empty(setup, tmp_path):
     assert guarded[0].item() == 0.0 and torch.all(guarded[1:] > 0)
     ft.cfg = cfg.model_copy(update={"geo_min_cover": 0.0})
     assert ft.losses(batch, pl, seed=0)["mask"][0].item() > 0.0
+
+
+@pytest.mark.parametrize("policy", [None, "ACTIVE"])
+def test_finetune_makes_torchs_openmp_workers_passive_unless_told(tmp_path, policy):
+    """`polar6d finetune` starts torch with OMP_WAIT_POLICY=PASSIVE (spinning OpenMP workers starve
+    Dr.Jit's pool when another process shares the cores) and keeps a policy the caller set. libgomp
+    prints the policy it took (OMP_DISPLAY_ENV) when torch loads it; the run then stops at the missing
+    teacher, writing nothing."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env.update({"OMP_DISPLAY_ENV": "TRUE", **({"OMP_WAIT_POLICY": policy} if policy else {})})
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "polar6d", "finetune", "--teacher", str(tmp_path / "none.pt"),
+           "--student", str(tmp_path / "s.pt"), "--data", str(tmp_path),
+           "--detections", str(tmp_path / "d.json"), "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 2 and "--teacher file not found" in proc.stderr, proc.stderr
+    assert f"OMP_WAIT_POLICY = '{policy or 'PASSIVE'}'" in proc.stderr, proc.stderr
+    assert not out.exists()
+
+
+def test_finetune_threads_limit_torch_and_the_renderer(setup, tmp_path):
+    """finetune.threads sets the thread count of both pools a step uses: torch's and Dr.Jit's."""
+    import drjit as dr
+
+    captures, dets, teacher, student = setup
+    before = torch.get_num_threads(), dr.thread_count()
+    n = max(before) + 1  # neither pool's count now
+    try:
+        cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu", threads=n)
+        Finetuner(teacher, student, captures, "train", dets, tmp_path / "r", cfg, progress=False)
+        assert torch.get_num_threads() == n and dr.thread_count() == n
+    finally:
+        torch.set_num_threads(before[0])
+        dr.set_thread_count(before[1])
