@@ -50,6 +50,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="P",
         help="share of training frames with a procedural background behind the objects (the preset's)",
     )
+    t.add_argument(
+        "--sensor",
+        type=float,
+        default=None,
+        metavar="P",
+        help="share of training frames seen through the --sensor-camera's mosaic and noise (default 0)",
+    )
+    t.add_argument(
+        "--sensor-camera",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a dataset (e.g. the captures) whose dataset.json holds the target camera's sensor model",
+    )
     t.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = sub.add_parser(
@@ -88,15 +102,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _overrides(args) -> dict:
     ov = {}
-    for flag in ("steps", "batch_size", "lr", "seed", "threads", "workers", "source", "background"):
+    for flag in ("steps", "batch_size", "lr", "seed", "threads", "workers", "source", "background", "sensor"):
         v = getattr(args, flag)
         if v is not None:
             ov[flag] = v
+    if args.sensor_camera is not None:
+        ov["sensor_camera"] = _sensor_camera(args.sensor_camera)
     if args.pretrained is not None:
         ov["pretrained"] = None if args.pretrained == "none" else args.pretrained
     if args.inputs is not None:
         ov["model"] = {"inputs": args.inputs}
     return ov
+
+
+def _sensor_camera(root: Path) -> dict:
+    """The sensor camera of the dataset ``root`` as a CameraModel dict; UserError naming the file."""
+    from datagen.reader import DatasetReader
+    from polar6d.cli import UserError
+
+    if not root.is_dir():
+        raise UserError("not a dataset folder", f"--sensor-camera {root}")
+    camera = DatasetReader(root).sensor_camera()
+    if camera is None:
+        raise UserError("has no sensor_camera (a dataset rendered or ingested with raw/ mosaics has one)",
+                        str(root / "dataset.json"))  # fmt: skip
+    return camera.to_dict()
 
 
 def _train(args) -> int:

@@ -27,16 +27,22 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny_det")
-    make_tiny_dataset(root, n_frames=4, split="train", seed=0)
-    make_tiny_dataset(root, n_frames=2, split="val", seed=1)
+    make_tiny_dataset(root, n_frames=4, split="train", seed=0, with_raw=True)
+    make_tiny_dataset(root, n_frames=2, split="val", seed=1, with_raw=True)
     return root
+
+
+def _trained_cfg(tiny):
+    # half the frames on a procedural background and half through the sensor camera: the resume
+    # test below covers their draws too
+    camera = DatasetReader(tiny).sensor_camera().to_dict()
+    return resolve("tiny", {"pretrained": None, "background": 0.5, "sensor": 0.5, "sensor_camera": camera})
 
 
 @pytest.fixture(scope="module")
 def trained(tiny, tmp_path_factory):
     run = tmp_path_factory.mktemp("det_run")
-    # half the frames on a procedural background: the resume test below covers its draws too
-    DetectTrainer(resolve("tiny", {"pretrained": None, "background": 0.5}), tiny, run, progress=False).fit()
+    DetectTrainer(_trained_cfg(tiny), tiny, run, progress=False).fit()
     return run
 
 
@@ -197,12 +203,12 @@ def test_run_folder_checkpoints_and_resume_equals_uninterrupted(tiny, trained, t
         "step"
     ] in (2, 4)
     run = tmp_path / "run"
-    cfg = resolve("tiny", {"pretrained": None, "background": 0.5})
-    DetectTrainer(cfg, tiny, run, stop_after=2, progress=False).fit()
+    DetectTrainer(_trained_cfg(tiny), tiny, run, stop_after=2, progress=False).fit()
     assert load_detector_state(run / "checkpoints" / "last.pt")["step"] == 2
     DetectTrainer(None, tiny, run, resume=True, progress=False).fit()
     resumed = load_detector_state(run / "checkpoints" / "last.pt")
     assert resumed["step"] == 4 and resumed["config"]["background"] == 0.5
+    assert resumed["config"]["sensor"] == 0.5 and resumed["config"]["sensor_camera"]["pattern"] == "IMX250MYR"
     for k, v in full["model"].items():
         torch.testing.assert_close(resumed["model"][k], v, msg=k)
 
@@ -302,6 +308,7 @@ def test_predict_writes_detections_that_polar6d_predict_accepts(tiny, trained, t
 def test_bad_input_is_one_line_exit_2(tiny, trained, tmp_path, capsys):
     ckpt, out = trained / "checkpoints" / "best.pt", tmp_path / "d.json"
     train = f"detect train --data {tiny} --no-progress --out"
+    nosensor = make_tiny_dataset(tmp_path / "nosensor", n_frames=1)
     cases = [
         (
             f"detect predict --checkpoint {ckpt} --data {tiny} --split nope --out {out}",
@@ -310,6 +317,10 @@ def test_bad_input_is_one_line_exit_2(tiny, trained, tmp_path, capsys):
         (f"detect predict --checkpoint {tmp_path}/none.pt --data {tiny} --split val --out {out}", "none.pt"),
         (f"{train} {tmp_path}/r --preset tiny --pretrained none --batch-size 99", "exceeds"),
         (f"{train} {tmp_path}/r --preset tiny --background 1.5", "background: a share of frames"),
+        (f"{train} {tmp_path}/r --preset tiny --sensor 0.5", "needs a sensor camera (--sensor-camera)"),
+        (f"{train} {tmp_path}/r --preset tiny --sensor 0.5 --sensor-camera {nosensor}", "dataset.json"),
+        (f"{train} {tmp_path}/r --preset tiny --sensor 0.5 --sensor-camera {tmp_path}/nope", "nope"),
+        (f"{train} {tmp_path}/r --preset tiny --sensor 1 --sensor-camera {tiny} --source raw", "clean pol/"),
         (f"detect train --data {tmp_path}/missing --out {tmp_path}/r2", "missing"),
         (f"{train} {trained} --preset tiny", "--resume"),  # a finished run is not overwritten
         (f"{train} {tmp_path}/r3 --resume", "nothing to resume"),

@@ -17,7 +17,9 @@ flip (S2 negated: a mirror about the vertical axis maps AoLP phi to pi - phi) an
 physically consistent changes the teacher trains with). With ``p_background`` > 0, that share of the
 draws also replaces every pixel outside the labelled objects' visible masks by a procedural surface
 (``training.background.paste_background``), so that the detector does not learn the training set's
-table and room as the only "not an object".
+table and room as the only "not an object". With ``p_sensor`` > 0 and a ``sensor_camera``, that share
+of the draws is finally seen through the target camera (``training.sensor_aug.sensor_roundtrip``:
+mosaic, noise, quantisation and the inversion ``--source raw`` applies to a capture).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from datagen.reader import DatasetReader
 
 from ..augment import AugmentConfig, augment_stokes
 from ..background import BackgroundConfig, paste_background
+from ..sensor_aug import check_frame_size, sensor_roundtrip
 from .model import detector_input
 
 __all__ = ["DetectionDataset", "xywh_to_xyxy", "xyxy_to_xywh", "collate_frames", "SOURCES"]
@@ -72,6 +75,8 @@ class DetectionDataset(Dataset):
         min_visib_fract: instances below it are not targets.
         seed: base of the augmentation draws.
         p_background: share of training draws with a procedural background behind the objects.
+        p_sensor: share of training draws seen through ``sensor_camera`` (needs one when > 0).
+        sensor_camera: the target camera (``polarimetry.sensor.CameraModel``), e.g. the captures'.
     """
 
     def __init__(
@@ -88,6 +93,8 @@ class DetectionDataset(Dataset):
         hflip: bool = True,
         p_background: float = 0.0,
         background: BackgroundConfig | None = None,
+        p_sensor: float = 0.0,
+        sensor_camera=None,
     ):
         if source not in SOURCES:
             raise ValueError(f"source: '{source}' unknown, expected one of {SOURCES}")
@@ -115,6 +122,18 @@ class DetectionDataset(Dataset):
             if self.camera_model is None:
                 raise ValueError(f"{self.root}: --source raw needs a sensor camera in dataset.json")
         self.frames = self.reader.frames(split)
+        if not 0.0 <= p_sensor <= 1.0:
+            raise ValueError(f"p_sensor: expected a probability in [0, 1], got {p_sensor}")
+        self.p_sensor = float(p_sensor) if self.train else 0.0
+        self.sensor_camera = sensor_camera
+        if self.p_sensor > 0:
+            if sensor_camera is None:
+                raise ValueError("p_sensor > 0 needs a sensor_camera")
+            if source == "raw":  # those frames already come through a camera
+                raise ValueError("p_sensor > 0 simulates a camera on clean frames: it needs source 'pol'")
+            if self.frames:
+                c = self.reader.camera(split, *self.frames[0])
+                check_frame_size(sensor_camera, c["height"], c["width"], f"{self.root / split}")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -170,6 +189,8 @@ class DetectionDataset(Dataset):
                 S[2] = -S[2]
                 boxes = np.stack([W - 1 - boxes[:, 2], boxes[:, 1], W - 1 - boxes[:, 0], boxes[:, 3]], 1)
             S = augment_stokes(S, rng, self.augment)
+            if self.p_sensor > 0 and rng.random() < self.p_sensor:
+                S = sensor_roundtrip(S, self.sensor_camera, rng)
         x = detector_input(torch.from_numpy(np.ascontiguousarray(np.moveaxis(S, 3, 1))), self.inputs)
         return {
             "image": x,

@@ -67,6 +67,10 @@ class DetectTrainConfig:
     augment: bool = True
     background: float = 0.0
     """share of training frames drawn on a procedural background (training/background.py)"""
+    sensor: float = 0.0
+    """share of training frames seen through ``sensor_camera`` (training/sensor_aug.py)"""
+    sensor_camera: dict | None = None
+    """the target camera as a ``polarimetry.sensor.CameraModel`` dict (e.g. the captures' dataset.json)"""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -131,7 +135,27 @@ def from_dict(d: dict) -> DetectTrainConfig:
             raise ValueError(f"{k}: must be >= 1, got {getattr(cfg, k)}")
     if not 0.0 <= cfg.background <= 1.0:
         raise ValueError(f"background: a share of frames in [0, 1], got {cfg.background}")
+    if not 0.0 <= cfg.sensor <= 1.0:
+        raise ValueError(f"sensor: a share of frames in [0, 1], got {cfg.sensor}")
+    if cfg.sensor > 0:
+        if cfg.sensor_camera is None:
+            raise ValueError("sensor: a share > 0 needs a sensor camera (--sensor-camera)")
+        if cfg.source != "pol":
+            raise ValueError(f"sensor: simulates a camera on clean pol/ frames, not on source '{cfg.source}'")
+    if cfg.sensor_camera is not None:
+        from polarimetry.sensor import CameraModel
+
+        try:
+            CameraModel.from_dict(cfg.sensor_camera)
+        except (TypeError, ValueError, KeyError) as e:
+            raise ValueError(f"sensor_camera: {e}") from e
     return cfg
+
+
+def _camera(d: dict | None):
+    from polarimetry.sensor import CameraModel
+
+    return None if d is None else CameraModel.from_dict(d)
 
 
 def lr_at(step: int, cfg: DetectTrainConfig) -> float:
@@ -235,6 +259,8 @@ class DetectTrainer:
             train=cfg.augment,
             seed=cfg.seed,
             p_background=cfg.background,
+            p_sensor=cfg.sensor,
+            sensor_camera=_camera(cfg.sensor_camera),
             **kw,
         )
         self.obj_ids = list(self.train_set.obj_ids)

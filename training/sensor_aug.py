@@ -1,0 +1,62 @@
+"""A target camera's sensor simulated on clean synthetic Stokes frames.
+
+Synthetic training frames hold the clean Stokes of the render; a capture arrives as a raw mosaic
+(colour-polarisation cells, lens blur, analyser contrast, shot and read noise, quantisation) and is
+inverted by ``polarimetry.sensor.stokes_from_raw``. On the capture-like domain that inversion costs
+a detector trained on clean frames far more AP50 than the scene's own shift (docs/detect.md), so a
+share of the training frames goes through the same camera: ``simulate_sensor`` and then
+``stokes_from_raw``, the one implementation of each direction that the renderer's ``raw/`` output
+and every ``--source raw`` reader use. Only the camera model is needed (a capture's
+``dataset.json``), no labels of the captures.
+
+The exposure is drawn per frame, log-uniform over ``EXPOSURE_RANGE`` times the camera's own: the
+noise level follows the light that reaches the sensor, which varies between scenes and captures.
+Randomness only from the ``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from polarimetry.sensor import CameraModel, simulate_sensor, stokes_from_raw
+
+__all__ = ["EXPOSURE_RANGE", "check_frame_size", "sensor_roundtrip"]
+
+EXPOSURE_RANGE = (0.5, 2.0)
+"""factor on the camera's exposure_e (electrons per radiance unit), drawn log-uniform per frame"""
+
+
+def check_frame_size(camera: CameraModel, height: int, width: int, where: str) -> None:
+    """ValueError naming ``where`` unless the camera's mosaic cell tiles a (height, width) frame."""
+    b = camera.mosaic_pattern.block
+    if height % b or width % b:
+        raise ValueError(
+            f"{where}: the sensor camera's {b}x{b} mosaic cell ({camera.mosaic_pattern.name}) does not "
+            f"tile {width}x{height} frames"
+        )
+
+
+def sensor_roundtrip(
+    S: np.ndarray,
+    camera: CameraModel,
+    rng: np.random.Generator,
+    exposure: tuple[float, float] = EXPOSURE_RANGE,
+) -> np.ndarray:
+    """The Stokes image the camera would deliver for a clean one, at a random exposure.
+
+    Args:
+        S: clean linear Stokes in radiance units (S0, S1, S2), physical (S0 >= |S12|).
+        camera: the target camera (``CameraModel``).
+        rng: the noise and the exposure draw.
+        exposure: range of the factor on ``camera.exposure_e`` (log-uniform).
+
+    Shape:
+        S (3, H, W, 3) -> (3, H, W, C) float32, C = 3 (colour camera) or 1 (mono), as ``--source raw``
+        reads a capture.
+    """
+    lo, hi = exposure
+    k = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    cam = dataclasses.replace(camera, exposure_e=camera.exposure_e * k)
+    return stokes_from_raw(simulate_sensor(np.asarray(S, np.float64), cam, rng), cam)
