@@ -89,6 +89,8 @@ teacher-cpu: setup
 # TRAIN_BOXES=gt: fine-tune on the capture train split's GT visible boxes (`polar6d detect gt`) instead
 # of the detector's, to separate the detector from the self-supervised losses (docs/selfsup.md); an OUT
 # keeps the boxes it was fine-tuned with (a rerun with the other setting is refused: use another OUT).
+# DETECT_PRESET / DETECT_FLAGS: the detector's preset and extra `detect train` flags (DETECT_FLAGS= trains
+# it on the clean synthetic frames only).
 TEACHER        ?=
 FT_STEPS       ?= 600
 CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
@@ -98,6 +100,8 @@ ABLATIONS      ?= 0
 TRAIN_BOXES    ?= detect
 ABLATION_ROWS  ?= no_physics:finetune.w_physics=0 no_lambda:finetune.lambda_weighting=false no_mask:finetune.w_mask=0
 DETECT_PRESET  ?= $(if $(filter 1,$(PRETRAINED)),cpu,cpu-scratch)
+# half the detector's synthetic training frames through the captures' own sensor model (docs/detect.md)
+DETECT_FLAGS   ?= --sensor 0.5 --sensor-camera $$out/capture
 selfsup-cpu: setup
 	@set -e; out="$(or $(OUT),runs/selfsup-cpu)"; p6d="$(CURDIR)/$(VENV)/bin/polar6d"; py="$(CURDIR)/$(PY)"; \
 	stage() { name=$$1; shift; t0=$$(date +%s); echo "selfsup-cpu: $$name ..."; "$$@"; \
@@ -116,7 +120,7 @@ selfsup-cpu: setup
 	tckpt="$$teacher/run/checkpoints/best.pt"; \
 	[ -f "$$tckpt" ] || { echo "selfsup-cpu: $$tckpt: no teacher (run make teacher-cpu OUT=$$teacher)"; exit 2; }; \
 	stage render "$$p6d" generate $(CAPTURE_CONFIG) --out "$$out/capture"; \
-	dflags="--preset $(DETECT_PRESET)"; [ -f "$$out/detector/checkpoints/last.pt" ] && dflags=--resume; \
+	dflags="--preset $(DETECT_PRESET) $(DETECT_FLAGS)"; [ -f "$$out/detector/checkpoints/last.pt" ] && dflags=--resume; \
 	stage detector "$$p6d" detect train --data "$$teacher/data" --out "$$out/detector" $$dflags; \
 	for s in train test; do det="$$out/detections_$$s.json"; \
 	  if [ "$$det" -nt "$$out/detector/checkpoints/best.pt" ]; then echo "selfsup-cpu: detect $$s: $$det is newer than the detector, kept"; \
