@@ -407,7 +407,7 @@ class Trainer:
             self._validate_and_keep_best()
         self.save("last.pt")
         refit = None
-        if t.head_refit_steps and self.step >= self.total_steps and not self._stopped():
+        if t.head_refit_steps and finished and not self._stopped():
             refit = self._refit_head()
         if self.writer is not None:
             self.writer.close()

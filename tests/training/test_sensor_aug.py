@@ -11,16 +11,11 @@ import torch
 from datagen.reader import DatasetReader
 from polarimetry import dolp
 from polarimetry.sensor import CAMERA_PRESETS
+from tests.polarimetry.test_sensor import _flat_stokes as _flat
 from training.detect.data import DetectionDataset
 from training.sensor_aug import check_frame_size, sensor_roundtrip
 
 from .fixtures import make_tiny_dataset
-
-
-def _flat(h, w, s0, rho=0.0, phi=0.0):
-    S = np.zeros((3, h, w, 3))
-    S[0], S[1], S[2] = s0, s0 * rho * np.cos(2 * phi), s0 * rho * np.sin(2 * phi)
-    return S
 
 
 def test_an_ideal_camera_returns_the_frame_to_quantisation():
