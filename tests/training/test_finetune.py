@@ -147,7 +147,9 @@ def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_pa
         np.testing.assert_allclose(box["R"][i].double().numpy(), e.R, atol=1e-5)
 
 
-@pytest.mark.parametrize("case", ["student_is_teacher", "bad_detections", "raw_without_sensor", "no_mesh"])
+@pytest.mark.parametrize(
+    "case", ["student_is_teacher", "bad_detections", "raw_without_sensor", "no_mesh", "teacher_other_objects"]
+)
 def test_finetune_bad_inputs_one_line_exit_2_nothing_written(setup, tmp_path, capsys, case):
     captures, dets, teacher, student = setup
     out = tmp_path / "out"
@@ -170,6 +172,15 @@ def test_finetune_bad_inputs_one_line_exit_2_nothing_written(setup, tmp_path, ca
         (copy / "models" / "obj_000002.ply").unlink()
         args[args.index("--data") + 1] = str(copy)
         named = "obj_000002.ply"
+    elif case == "teacher_other_objects":  # captures of objects 1 and 3 only: the teacher also knows 2
+        copy = tmp_path / "caps"
+        shutil.copytree(captures, copy)
+        info_path = copy / "models" / "models_info.json"
+        info = json.loads(info_path.read_text())
+        del info["2"]
+        info_path.write_text(json.dumps(info))
+        args[args.index("--data") + 1] = str(copy)
+        named = str(teacher)
     capsys.readouterr()
     assert cli_main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
