@@ -166,21 +166,19 @@ def test_finetune_bad_inputs_one_line_exit_2_nothing_written(setup, tmp_path, ca
     elif case == "raw_without_sensor":
         args += ["--source", "raw"]
         named = "sensor camera"
-    elif case == "no_mesh":
+    elif case in ("no_mesh", "teacher_other_objects"):
         copy = tmp_path / "caps"
         shutil.copytree(captures, copy)
-        (copy / "models" / "obj_000002.ply").unlink()
         args[args.index("--data") + 1] = str(copy)
-        named = "obj_000002.ply"
-    elif case == "teacher_other_objects":  # captures of objects 1 and 3 only: the teacher also knows 2
-        copy = tmp_path / "caps"
-        shutil.copytree(captures, copy)
-        info_path = copy / "models" / "models_info.json"
-        info = json.loads(info_path.read_text())
-        del info["2"]
-        info_path.write_text(json.dumps(info))
-        args[args.index("--data") + 1] = str(copy)
-        named = str(teacher)
+        if case == "no_mesh":
+            (copy / "models" / "obj_000002.ply").unlink()
+            named = "obj_000002.ply"
+        else:  # captures of objects 1 and 3 only: the teacher also knows 2
+            info_path = copy / "models" / "models_info.json"
+            info = json.loads(info_path.read_text())
+            del info["2"]
+            info_path.write_text(json.dumps(info))
+            named = str(teacher)
     capsys.readouterr()
     assert cli_main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
