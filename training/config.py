@@ -363,6 +363,12 @@ class FinetuneConfig(_Section):
     w_pseudo: float = Field(
         1.0, ge=0, description="weight of the pseudo-pose term (point matching against the teacher's pose)."
     )
+    pseudo_loss: Literal["points", "disentangled"] = Field(
+        "points",
+        description="form of the pseudo-pose term: points (point matching of the full poses, in "
+        "diameters) | disentangled (the pretraining's rotation point matching + SITE centre + SITE "
+        "depth terms against the teacher's pose; training.selfsup.pose_disentangled).",
+    )
     lambda_weighting: bool = Field(
         True,
         description="scale each sample's pseudo-pose term by lambda_1 from the teacher's self-consistency "

@@ -349,16 +349,19 @@ class Finetuner:
                 with torch.no_grad():
                     ema_out = self.ema(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
                     R_ref, t_ref = (x.float() for x in decode_pose(ema_out, batch))
-            pm = selfsup.pose_point_matching(
-                R,
-                t_m,
-                R_ref,
-                t_ref,
-                batch["model_points_m"],
-                batch["diameter_m"],
-                batch["sym_R"],
-                batch["sym_count"],
-            )
+            if c.pseudo_loss == "disentangled":
+                pm = selfsup.pose_disentangled(out, batch, R_ref, t_ref)
+            else:
+                pm = selfsup.pose_point_matching(
+                    R,
+                    t_m,
+                    R_ref,
+                    t_ref,
+                    batch["model_points_m"],
+                    batch["diameter_m"],
+                    batch["sym_R"],
+                    batch["sym_count"],
+                )
             terms["pseudo"] = pm * (pl["lambda1"] if c.lambda_weighting else 1.0)
         if any(getattr(c, f"w_{k}") for k in _RENDER_TERMS):
             mask, normals, interior = self._render(R, t_m, batch["K_crop"], batch["obj_id"], seed)

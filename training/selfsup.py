@@ -3,8 +3,12 @@ measured polarisation, through silhouettes and normals rendered at the student's
 (``training.diffrender``). Every term is per sample, shape (B,), so ``finetune`` weights and masks
 them per sample.
 
-* L_pseudo = lambda_1 * PM(student pose, teacher pose): symmetry-aware point matching (ADD / ADD-S
-  form, L1, in units of the object's diameter) of the full poses, rotation and translation;
+* L_pseudo = lambda_1 * L_pose(student pose, teacher pose), symmetry-aware, in one of two forms
+  (``finetune.pseudo_loss``): ``points``, the point matching (ADD / ADD-S form, L1, in units of the
+  object's diameter) of the full poses (``pose_point_matching``); ``disentangled``, the pose terms the
+  student was pretrained with (``losses.supervised_losses``: rotation-only point matching of the
+  allocentric rotations + L1 of SITE's centre offset and log-depth), with the teacher's pose as the
+  target (``pose_disentangled``);
 * lambda_1 from the teacher's self-consistency: the IoU of its predicted mask with the silhouette
   rendered at its own predicted pose (``self_consistency_weight``);
 * L_mask = mean |rendered silhouette - teacher mask| over the pixels the comparison may use, for the
@@ -29,7 +33,8 @@ import torch
 
 from polarimetry import dolp, inverse_model
 
-from .losses import symmetric_point_distance
+from .losses import supervised_losses, symmetric_point_distance
+from .pose import ego_to_allo, matrix_to_rot6d, site_encode
 
 
 def pose_point_matching(
@@ -51,6 +56,28 @@ def pose_point_matching(
     """
     d = symmetric_point_distance(R_pred, R_ref, points_m, sym_R, sym_count, t_pred_m, t_ref_m)
     return d / diameter_m.to(R_pred.dtype)
+
+
+def pose_disentangled(out: dict, batch: dict, R_ref: torch.Tensor, t_ref_m: torch.Tensor) -> torch.Tensor:
+    """L_rot + L_center + L_z of the student's outputs against a reference pose, per sample: the
+    supervised pose terms (``losses.supervised_losses``) with (R_ref, t_ref) encoded as their targets
+    (allocentric rot6d; SITE in the crop's ROI). Each term has its own scale (the rotation in object
+    extents, the centre in ROI sides, the depth as a log ratio), so a depth error cannot drown the
+    rotation's gradient as it does in the full poses' point matching, where both are in diameters.
+
+    Shape: out rot6d (B, 6), site (B, 3); batch K (B, 3, 3), roi_center_px (B, 2), roi_size_px (B,),
+    diameter_m (B,), extent_m (B, 3), model_points_m (B, P, 3), sym_R, sym_count; R_ref (B, 3, 3),
+    t_ref_m (B, 3) -> (B,).
+    """
+    f32 = torch.float32
+    R_ref, t_ref_m = R_ref.to(f32), t_ref_m.to(f32)
+    site_ref = site_encode(
+        t_ref_m, batch["K"].to(f32), batch["roi_center_px"].to(f32), batch["roi_size_px"].to(f32),
+        batch["diameter_m"].to(f32),
+    )  # fmt: skip
+    targets = {**batch, "rot6d_allo": matrix_to_rot6d(ego_to_allo(R_ref, t_ref_m)), "site": site_ref}
+    terms = supervised_losses(out, targets, use_normals=False)
+    return terms["rot"] + terms["center"] + terms["z"]
 
 
 def masked_iou(a: torch.Tensor, b: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:

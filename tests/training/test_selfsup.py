@@ -44,6 +44,56 @@ def test_pose_point_matching_closed_forms():
     assert (selfsup.pose_point_matching(R @ S, t, R, t, pts, diam, syms, one) > 0.05).all()
 
 
+def test_pose_disentangled_closed_forms():
+    """Zero at the student's own decoded pose; a pure depth change by a factor k costs |ln k| (SITE's
+    log-depth), a pure in-plane rotation its rotation point matching, a listed symmetry nothing."""
+    from training.losses import point_matching_loss
+    from training.pose import ego_to_allo
+    from training.predict import decode_pose
+
+    g = torch.Generator().manual_seed(1)
+    B = 3
+    pts = torch.randn(B, 40, 3, generator=g) * 0.04
+    out = {"rot6d": torch.randn(B, 6, generator=g), "site": torch.randn(B, 3, generator=g) * 0.1}
+    K = torch.tensor([[500.0, 0, 160], [0, 500.0, 128], [0, 0, 1]]).expand(B, 3, 3)
+    batch = {
+        "K": K,
+        "roi_center_px": torch.tensor([[150.0, 120], [200, 90], [100, 160]]),
+        "roi_size_px": torch.tensor([80.0, 120, 60]),
+        "diameter_m": torch.tensor([0.1, 0.15, 0.08]),
+        "extent_m": torch.tensor([[0.08, 0.06, 0.05], [0.1, 0.1, 0.12], [0.05, 0.04, 0.06]]),
+        "model_points_m": pts,
+        "sym_R": torch.eye(3).expand(B, 1, 3, 3),
+        "sym_count": torch.ones(B, dtype=torch.long),
+    }
+    R, t = (x.float() for x in decode_pose(out, batch))
+    torch.testing.assert_close(selfsup.pose_disentangled(out, batch, R, t), torch.zeros(B), atol=2e-5, rtol=0)
+    k = torch.tensor([1.1, 0.8, 1.5])
+    # t scaled along its own ray: same image centre and allocentric rotation, SITE z changes by ln k
+    far = selfsup.pose_disentangled(out, batch, allo_keep(R, t, t * k[:, None]), t * k[:, None])
+    torch.testing.assert_close(far, k.log().abs(), atol=2e-5, rtol=0)
+    # a reference that differs by a listed symmetry (R_ref S = R): free; unlisted: the rotation PM
+    S = _axis_angle([0, 0, 1], 90.0).float()
+    R_allo = ego_to_allo(R, t)
+    R_ref = allo_keep(R_allo @ S.T, t, t, from_allo=True)
+    unlisted = selfsup.pose_disentangled(out, batch, R_ref, t)
+    expect = point_matching_loss(R_allo, R_allo @ S.T, pts, batch["extent_m"])
+    assert (expect > 0.1).all()
+    torch.testing.assert_close(unlisted, expect, atol=2e-5, rtol=1e-4)
+    sym_R = torch.stack([torch.eye(3), S]).expand(B, 2, 3, 3)
+    sym = {**batch, "sym_R": sym_R, "sym_count": torch.full((B,), 2)}
+    free = selfsup.pose_disentangled(out, sym, R_ref, t)
+    torch.testing.assert_close(free, torch.zeros(B), atol=2e-5, rtol=0)
+
+
+def allo_keep(R, t_old, t_new, from_allo=False):
+    """The egocentric rotation at t_new with the allocentric rotation of (R, t_old) (or R itself
+    allocentric)."""
+    from training.pose import allo_to_ego, ego_to_allo
+
+    return allo_to_ego(R if from_allo else ego_to_allo(R, t_old), t_new)
+
+
 def test_masked_iou_and_self_consistency_weight():
     a = torch.zeros(1, 4, 4, dtype=torch.bool)
     b = torch.zeros_like(a)
