@@ -277,7 +277,10 @@ class Finetuner:
                 made_with = pl.get("solver", torch.tensor([-1, -1])).tolist()
                 same = int(pl["n"]) == len(self.ds) and made_with == solver_key
                 if same and "cover" in pl:
-                    return {k: v for k, v in pl.items() if k not in ("n", "solver")}
+                    pl = {k: v for k, v in pl.items() if k not in ("n", "solver")}
+                    # lambda_1 from the cached IoU with this run's mapping (iou_lo / iou_hi may differ)
+                    pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], c.iou_lo, c.iou_hi)
+                    return pl
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
         r, tm = self.res, self.tcfg.model

@@ -147,6 +147,21 @@ def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_pa
         np.testing.assert_allclose(box["R"][i].double().numpy(), e.R, atol=1e-5)
 
 
+def test_cached_pseudo_labels_take_lambda1_from_this_runs_mapping(setup, tmp_path):
+    """The cache keeps the self-consistency IoU; lambda_1 is mapped again with the reading run's
+    iou_lo / iou_hi, so a changed mapping never trains on the old weights."""
+    captures, dets, teacher, student = setup
+    run = tmp_path / "r"
+    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu")
+    first = Finetuner(teacher, student, captures, "train", dets, run, cfg, progress=False).pseudo_labels()
+    soft = cfg.model_copy(update={"iou_lo": 0.0, "iou_hi": 0.01})
+    again = Finetuner(teacher, student, captures, "train", dets, run, soft, progress=False).pseudo_labels()
+    torch.testing.assert_close(again["iou"], first["iou"])  # the cache was read, not rebuilt
+    expect = ((first["iou"] - 0.0) / 0.01).clamp(0, 1)
+    torch.testing.assert_close(again["lambda1"], expect)
+    assert (first["iou"] > 0.01).any() and not torch.equal(again["lambda1"], first["lambda1"])
+
+
 @pytest.mark.parametrize(
     "case", ["student_is_teacher", "bad_detections", "raw_without_sensor", "no_mesh", "teacher_other_objects"]
 )
