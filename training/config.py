@@ -400,8 +400,11 @@ class FinetuneConfig(_Section):
         description="with pseudo_rotation template or aolp: keep the teacher's own rotation below this "
         "match score (predict --template-min-score).",
     )
-    iou_lo: float = Field(0.5, ge=0, le=1, description="self-consistency IoU at which lambda_1 is 0.")
-    iou_hi: float = Field(0.9, ge=0, le=1, description="self-consistency IoU from which lambda_1 is 1.")
+    # 0.3 / 0.7 rather than 0.5 / 0.9: on make selfsup-cpu the stricter mapping left a mean lambda_1 of
+    # 0.2, and fine-tuning on GT poses with it gained nothing either -- too few effective samples
+    # (docs/selfsup.md, "what limits the fine-tuning — lambda_1's sample budget")
+    iou_lo: float = Field(0.3, ge=0, le=1, description="self-consistency IoU at which lambda_1 is 0.")
+    iou_hi: float = Field(0.7, ge=0, le=1, description="self-consistency IoU from which lambda_1 is 1.")
     w_mask: float = Field(
         1.0, ge=0, description="weight of the mask term (rendered silhouette vs the teacher's mask)."
     )

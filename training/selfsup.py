@@ -104,7 +104,7 @@ def mask_coverage(teacher_visible: torch.Tensor, rendered: torch.Tensor, keep: t
     return _ratio_or_zero(num, (rendered & keep).flatten(1).sum(1).float())
 
 
-def self_consistency_weight(iou: torch.Tensor, lo: float = 0.5, hi: float = 0.9) -> torch.Tensor:
+def self_consistency_weight(iou: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     """lambda_1 from the teacher's self-consistency IoU: 0 at or below ``lo`` (the teacher's pose does
     not explain its own mask), 1 at or above ``hi``, linear between. Shape: (B,) -> (B,)."""
     if not 0 <= lo < hi <= 1:

@@ -104,7 +104,7 @@ def test_masked_iou_and_self_consistency_weight():
     keep[0, 2:, :] = False  # b's row 2 no longer counts: inter 4, union 8
     assert selfsup.masked_iou(a, b, keep).item() == pytest.approx(4 / 8)
     assert selfsup.masked_iou(a & False, b & False, keep).item() == 0.0  # empty union
-    w = selfsup.self_consistency_weight(torch.tensor([0.2, 0.5, 0.7, 0.9, 1.0]))
+    w = selfsup.self_consistency_weight(torch.tensor([0.2, 0.5, 0.7, 0.9, 1.0]), 0.5, 0.9)
     torch.testing.assert_close(w, torch.tensor([0.0, 0.0, 0.5, 1.0, 1.0]))
     with pytest.raises(ValueError, match="lo < hi"):
         selfsup.self_consistency_weight(w, 0.9, 0.5)
