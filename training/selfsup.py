@@ -61,9 +61,9 @@ def pose_point_matching(
 def pose_disentangled(out: dict, batch: dict, R_ref: torch.Tensor, t_ref_m: torch.Tensor) -> torch.Tensor:
     """L_rot + L_center + L_z of the student's outputs against a reference pose, per sample: the
     supervised pose terms (``losses.supervised_losses``) with (R_ref, t_ref) encoded as their targets
-    (allocentric rot6d; SITE in the crop's ROI). Each term has its own scale (the rotation in object
-    extents, the centre in ROI sides, the depth as a log ratio), so a depth error cannot drown the
-    rotation's gradient as it does in the full poses' point matching, where both are in diameters.
+    (allocentric rot6d; SITE in the crop's ROI). Each term keeps its own scale, as in pretraining:
+    the rotation in object extents, the centre in ROI sides, the depth as a log ratio (the full
+    poses' point matching puts rotation and translation errors both in diameters).
 
     Shape: out rot6d (B, 6), site (B, 3); batch K (B, 3, 3), roi_center_px (B, 2), roi_size_px (B,),
     diameter_m (B,), extent_m (B, 3), model_points_m (B, P, 3), sym_R, sym_count; R_ref (B, 3, 3),
