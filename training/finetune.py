@@ -264,8 +264,17 @@ class Finetuner:
 
         Returns tensors indexed by sample: R (N, 3, 3), t_m (N, 3), mask (N, r, r) probability,
         normals (N, r, r, 3), keep (N, r, r) bool, iou (N,), lambda1 (N,), cover (N,)
-        (``selfsup.mask_coverage``).
+        (``selfsup.mask_coverage``). lambda_1 is not cached: it is this run's mapping of the cached
+        IoU (``iou_lo`` / ``iou_hi`` may differ from the run that made the cache).
         """
+        pl = self._teacher_labels()
+        pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], self.cfg.iou_lo, self.cfg.iou_hi)
+        return pl
+
+    @torch.no_grad()
+    def _teacher_labels(self) -> dict[str, torch.Tensor]:
+        """``pseudo_labels`` without lambda1: read from ``RUN/pseudo_labels.pt`` when it was made with
+        this pose solver for these samples, else computed and written there."""
         path = self.run_dir / "pseudo_labels.pt"
         c = self.cfg
         # the pose solver the labels were made with: a cache from another setting is rebuilt
@@ -277,10 +286,7 @@ class Finetuner:
                 made_with = pl.get("solver", torch.tensor([-1, -1])).tolist()
                 same = int(pl["n"]) == len(self.ds) and made_with == solver_key
                 if same and "cover" in pl:
-                    pl = {k: v for k, v in pl.items() if k not in ("n", "solver")}
-                    # lambda_1 from the cached IoU with this run's mapping (iou_lo / iou_hi may differ)
-                    pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], c.iou_lo, c.iou_hi)
-                    return pl
+                    return {k: v for k, v in pl.items() if k not in ("n", "solver", "lambda1")}
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
         r, tm = self.res, self.tcfg.model
@@ -316,7 +322,6 @@ class Finetuner:
         rendered = pl.pop("rendered") > 0.5
         pl["iou"] = selfsup.masked_iou(rendered, teacher_visible, pl["keep"])
         pl["cover"] = selfsup.mask_coverage(teacher_visible, rendered, pl["keep"])
-        pl["lambda1"] = selfsup.self_consistency_weight(pl["iou"], self.cfg.iou_lo, self.cfg.iou_hi)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         made_with = torch.tensor(solver_key, dtype=torch.float64)
         cache = {**pl, "n": torch.tensor(len(self.ds)), "solver": made_with}

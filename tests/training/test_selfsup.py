@@ -46,7 +46,8 @@ def test_pose_point_matching_closed_forms():
 
 def test_pose_disentangled_closed_forms():
     """Zero at the student's own decoded pose; a pure depth change by a factor k costs |ln k| (SITE's
-    log-depth), a pure in-plane rotation its rotation point matching, a listed symmetry nothing."""
+    log-depth), a rotation about the symmetry axis its rotation point matching unless the symmetry
+    is listed."""
     from training.losses import point_matching_loss
     from training.pose import ego_to_allo
     from training.predict import decode_pose
@@ -70,12 +71,12 @@ def test_pose_disentangled_closed_forms():
     torch.testing.assert_close(selfsup.pose_disentangled(out, batch, R, t), torch.zeros(B), atol=2e-5, rtol=0)
     k = torch.tensor([1.1, 0.8, 1.5])
     # t scaled along its own ray: same image centre and allocentric rotation, SITE z changes by ln k
-    far = selfsup.pose_disentangled(out, batch, allo_keep(R, t, t * k[:, None]), t * k[:, None])
+    far = selfsup.pose_disentangled(out, batch, _allo_keep(R, t, t * k[:, None]), t * k[:, None])
     torch.testing.assert_close(far, k.log().abs(), atol=2e-5, rtol=0)
     # a reference that differs by a listed symmetry (R_ref S = R): free; unlisted: the rotation PM
     S = _axis_angle([0, 0, 1], 90.0).float()
     R_allo = ego_to_allo(R, t)
-    R_ref = allo_keep(R_allo @ S.T, t, t, from_allo=True)
+    R_ref = _allo_keep(R_allo @ S.T, t, t, from_allo=True)
     unlisted = selfsup.pose_disentangled(out, batch, R_ref, t)
     expect = point_matching_loss(R_allo, R_allo @ S.T, pts, batch["extent_m"])
     assert (expect > 0.1).all()
@@ -86,7 +87,7 @@ def test_pose_disentangled_closed_forms():
     torch.testing.assert_close(free, torch.zeros(B), atol=2e-5, rtol=0)
 
 
-def allo_keep(R, t_old, t_new, from_allo=False):
+def _allo_keep(R, t_old, t_new, from_allo=False):
     """The egocentric rotation at t_new with the allocentric rotation of (R, t_old) (or R itself
     allocentric)."""
     from training.pose import allo_to_ego, ego_to_allo
