@@ -249,13 +249,31 @@ def test_pretrain_on_a_truncated_exr_leaves_no_run(data, tmp_path, capfd):
 
 
 @pytest.mark.parametrize(
-    "extra, expected", [(["--set", "nokey=1"], "nokey"), (["--set", "model.stages=x"], "model.stages")]
+    "extra, expected",
+    [
+        (["--set", "nokey=1"], "nokey"),
+        (["--set", "model.stages=x"], "model.stages"),
+        (["--sensor", "0.5"], "train.sensor"),  # no camera to simulate
+        (["--sensor", "1.5"], "train.sensor"),
+        (["--sensor", "0.5", "--sensor-camera", "{data}"], "dataset.json"),  # it has no sensor camera
+        (["--set", 'train.sensor_camera={"pattern": 3}'], "train.sensor_camera"),
+    ],
 )
 def test_pretrain_bad_training_config(extra, expected, data, tmp_path, capfd):
     out = tmp_path / "run"
     refused(
         capfd,
-        ["pretrain", "--data", data, "--preset", "tiny", "--out", out, "--no-progress", *extra],
+        [
+            "pretrain",
+            "--data",
+            data,
+            "--preset",
+            "tiny",
+            "--out",
+            out,
+            "--no-progress",
+            *(a.replace("{data}", str(data)) for a in extra),
+        ],  # fmt: skip
         expected,
     )
     assert not out.exists()

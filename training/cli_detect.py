@@ -107,7 +107,7 @@ def _overrides(args) -> dict:
         if v is not None:
             ov[flag] = v
     if args.sensor_camera is not None:
-        ov["sensor_camera"] = _sensor_camera(args.sensor_camera)
+        ov["sensor_camera"] = sensor_camera_dict(args.sensor_camera)
     if args.pretrained is not None:
         ov["pretrained"] = None if args.pretrained == "none" else args.pretrained
     if args.inputs is not None:
@@ -115,7 +115,7 @@ def _overrides(args) -> dict:
     return ov
 
 
-def _sensor_camera(root: Path) -> dict:
+def sensor_camera_dict(root: Path) -> dict:
     """The sensor camera of the dataset ``root`` as a CameraModel dict; UserError naming the file."""
     from datagen.reader import DatasetReader
     from polar6d.cli import UserError

@@ -39,6 +39,7 @@ _FLAGS = {
     "--threads": ("train.threads", int),
     "--source": ("train.source", str),
     "--init": ("train.init", str),
+    "--sensor": ("train.sensor", float),
 }
 
 
@@ -70,6 +71,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             kw = {"metavar": "CKPT"}
         p.add_argument(flag, type=typ, default=None, help=_help(key), **kw)
     p.add_argument(
+        "--sensor-camera",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a dataset (e.g. the captures) whose dataset.json holds the target camera of --sensor",
+    )
+    p.add_argument(
         "--no-normals", action="store_true", help="switch the normals off: " + _help("model.use_normals")
     )
     p.add_argument(
@@ -97,6 +105,10 @@ def _overrides(args) -> dict:
         ov["train.max_steps"] = None  # --epochs alone sets the run length, over a preset's max_steps
     if args.no_normals:
         ov["model.use_normals"] = False
+    if args.sensor_camera is not None:
+        from .cli_detect import sensor_camera_dict
+
+        ov["train.sensor_camera"] = sensor_camera_dict(args.sensor_camera)
     ov.update(parse_set(args.set))
     return ov
 

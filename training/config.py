@@ -286,6 +286,19 @@ class TrainConfig(_Section):
         description="inputs: pol (the rendered / ingested Stokes) | raw (the raw/ sensor mosaics through "
         "the dataset's sensor camera).",
     )
+    sensor: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="share of training draws whose frame is seen through train.sensor_camera first (its "
+        "mosaic, lens blur, analyser contrast and noise, inverted as --source raw reads a capture); needs "
+        "source pol.",
+    )
+    sensor_camera: dict | None = Field(
+        None,
+        description="the target camera for train.sensor, a polarimetry.sensor.CameraModel dict (pretrain "
+        "--sensor-camera DIR copies the one in DIR/dataset.json, e.g. the captures').",
+    )
     init: str | None = Field(
         None,
         description="start from this checkpoint's weights (same model; optimiser, step and schedule start "
@@ -326,6 +339,26 @@ class TrainConfig(_Section):
         description="obj_ids to train on (null = every object of the dataset's models_info); one class "
         "per object.",
     )
+
+    @model_validator(mode="after")
+    def _sensor_needs_a_camera(self) -> TrainConfig:
+        if self.sensor_camera is not None:
+            from polarimetry.sensor import CameraModel
+
+            try:
+                CameraModel.from_dict(self.sensor_camera)
+            except (TypeError, ValueError, KeyError) as e:
+                raise _Invalid("sensor_camera", f"not a sensor camera model ({e})") from None
+        if self.sensor > 0:
+            if self.sensor_camera is None:
+                raise _Invalid(
+                    "sensor", "a share > 0 needs train.sensor_camera (pretrain --sensor-camera DIR)"
+                )
+            if self.source != "pol":
+                raise _Invalid(
+                    "sensor", f"simulates a camera on clean pol/ frames, not on source '{self.source}'"
+                )
+        return self
 
 
 class PretrainConfig(_Section):

@@ -44,6 +44,7 @@ from eval.symmetry import axis_angle_matrix, symmetry_transforms
 from .augment import AugmentConfig, augment_stokes
 from .crops import crop_coords2d, crop_intrinsics, roi_dzi, roi_fixed, warp_linear, warp_nearest
 from .pose import ego_to_allo, matrix_to_rot6d, site_encode
+from .sensor_aug import check_frame_size, sensor_roundtrip
 
 __all__ = ["PoseDataset", "SampleRef", "collate", "build_loader", "DeterministicSampler"]
 __all__ += ["model_points_subset", "symmetry_rotations", "read_detections", "canonical_symmetry"]
@@ -224,6 +225,10 @@ class PoseDataset(Dataset):
         min_score: detections scoring below this are skipped.
         best_per_object: keep only the highest-scoring detection of each object in a frame (for
             scenes that hold each object at most once, as the BOP / PPP-Net datasets do).
+        p_sensor: share of training draws whose whole frame is seen through ``sensor_camera`` first
+            (``training.sensor_aug.sensor_roundtrip``: the target camera's mosaic, blur, contrast and
+            noise, inverted as ``--source raw`` reads a capture); 0 at test. Needs source "pol".
+        sensor_camera: the target camera (``polarimetry.sensor.CameraModel``), e.g. the captures'.
     """
 
     def __init__(
@@ -250,6 +255,8 @@ class PoseDataset(Dataset):
         labels: bool = True,
         min_score: float = 0.0,
         best_per_object: bool = False,
+        p_sensor: float = 0.0,
+        sensor_camera=None,
     ):
         from .modalities import MODALITIES
 
@@ -273,6 +280,7 @@ class PoseDataset(Dataset):
             self.camera_model = self.reader.sensor_camera()
             if self.camera_model is None:
                 raise ValueError(f"{self.reader.root}: source='raw' needs a sensor camera in dataset.json")
+        self._init_sensor(p_sensor, sensor_camera)
 
         objects, infos = self.reader.objects(), self.reader.models_info()
         self.model_obj_ids = sorted(infos)
@@ -365,6 +373,24 @@ class PoseDataset(Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    def _init_sensor(self, p_sensor: float, sensor_camera) -> None:
+        if not 0.0 <= p_sensor <= 1.0:
+            raise ValueError(f"p_sensor: expected a share in [0, 1], got {p_sensor}")
+        self.p_sensor = float(p_sensor) if self.train else 0.0
+        self.sensor_camera = sensor_camera
+        if self.p_sensor == 0:
+            return
+        if sensor_camera is None:
+            raise ValueError("p_sensor > 0 needs a sensor_camera")
+        if self.source != "pol":  # raw frames already come through a camera
+            raise ValueError(
+                f"p_sensor > 0 simulates a camera on clean frames: it needs source 'pol', not '{self.source}'"
+            )
+        frames = self.reader.frames(self.split) if (self.reader.root / self.split).is_dir() else []
+        if frames:
+            c = self.reader.camera(self.split, *frames[0])
+            check_frame_size(sensor_camera, c["height"], c["width"], f"{self.reader.root / self.split}")
+
     # -------------------------------------------------------------------------------- sample
     def full_stokes(self, scene_id: int, im_id: int) -> np.ndarray:
         """Linear Stokes of the whole frame from the selected source. Shape: (3, H, W, C) float32."""
@@ -382,6 +408,8 @@ class PoseDataset(Dataset):
             center, size = roi_fixed(ref.bbox, self.pad, (H, W))
 
         S = self.full_stokes(ref.scene_id, ref.im_id)  # (3, H, W, C)
+        if self.p_sensor > 0 and rng.random() < self.p_sensor:  # the mosaic tiles whole frames, not crops
+            S = sensor_roundtrip(S, self.sensor_camera, rng)
         C = S.shape[-1]
         crop = warp_linear(np.moveaxis(S, 0, 2).reshape(H, W, 3 * C), center, size, R_in)
         S_crop = np.moveaxis(crop.reshape(R_in, R_in, 3, C), 2, 0)  # (3, R, R, C)

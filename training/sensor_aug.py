@@ -22,10 +22,15 @@ import numpy as np
 
 from polarimetry.sensor import CameraModel, simulate_sensor, stokes_from_raw
 
-__all__ = ["EXPOSURE_RANGE", "check_frame_size", "sensor_roundtrip"]
+__all__ = ["EXPOSURE_RANGE", "camera_model", "check_frame_size", "sensor_roundtrip"]
 
 EXPOSURE_RANGE = (0.5, 2.0)
 """factor on the camera's exposure_e (electrons per radiance unit), drawn log-uniform per frame"""
+
+
+def camera_model(d: dict | None) -> CameraModel | None:
+    """A config's sensor camera (a ``CameraModel`` dict, or None) as the model."""
+    return None if d is None else CameraModel.from_dict(d)
 
 
 def check_frame_size(camera: CameraModel, height: int, width: int, where: str) -> None:

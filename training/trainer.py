@@ -66,6 +66,7 @@ from .models import build_model
 from .models.heads import batch_box_features
 from .predict import check_site_statistics, decode_pose, pose_errors
 from .runlog import plot_curves, write_metrics
+from .sensor_aug import camera_model
 
 # best.pt without a val split: the training loss averaged over this many last steps
 LOSS_WINDOW = 50
@@ -171,6 +172,8 @@ class Trainer:
             augment=bool(t.augment),
             obj_ids=t.objects,
             n_model_points=t.model_points,
+            p_sensor=t.sensor,
+            sensor_camera=camera_model(t.sensor_camera),
             **ds_kw,
         )
         self.cached: CachedDraws | None = None  # train.cache_draws: built when fit() starts

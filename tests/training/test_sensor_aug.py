@@ -1,6 +1,7 @@
 """A target camera simulated on clean frames: an ideal camera returns the frame, a real one keeps the
 level and adds the polarisation noise shot noise predicts, seeded; the detector dataset applies it
-to the share it is given, only in training, and refuses what it cannot simulate."""
+to the share it is given, only in training, and refuses what it cannot simulate; so does the pose
+dataset of pretraining."""
 
 import dataclasses
 
@@ -12,6 +13,7 @@ from datagen.reader import DatasetReader
 from polarimetry import dolp
 from polarimetry.sensor import CAMERA_PRESETS
 from tests.polarimetry.test_sensor import _flat_stokes as _flat
+from training.data import PoseDataset
 from training.detect.data import DetectionDataset
 from training.sensor_aug import check_frame_size, sensor_roundtrip
 
@@ -75,3 +77,35 @@ def test_detection_dataset_applies_the_share_in_training_only(tmp_path):
     odd = make_tiny_dataset(tmp_path / "odd", n_frames=1, width=66)
     with pytest.raises(ValueError, match="does not tile 66x48"):
         DetectionDataset(odd, "train", train=True, p_sensor=0.5, sensor_camera=cam)
+
+
+def test_pose_dataset_applies_the_share_in_training_only(tmp_path):
+    """The whole frame goes through the camera before the crop: the same DZI box, a different and
+    finite Stokes crop whose level the calibrated camera keeps; seeded per (seed, epoch, sample)."""
+    root = make_tiny_dataset(tmp_path / "d", n_frames=2, with_raw=True)
+    cam = DatasetReader(root).sensor_camera()
+    kw = dict(input_res=16, output_res=4, train=True, seed=5, augment=False)
+    plain = PoseDataset(root, "train", **kw)
+    seen = PoseDataset(root, "train", **kw, p_sensor=1.0, sensor_camera=cam)
+    for i in range(len(plain)):
+        a, b = plain[i], seen[i]
+        np.testing.assert_array_equal(a["roi_center_px"], b["roi_center_px"])
+        assert not np.array_equal(a["stokes"], b["stokes"]) and np.isfinite(b["stokes"]).all()
+        assert b["stokes"][0].mean() == pytest.approx(a["stokes"][0].mean(), rel=0.1)
+        np.testing.assert_array_equal(b["stokes"], seen[i]["stokes"])
+    seen.set_epoch(1)
+    assert not np.array_equal(
+        seen[0]["stokes"], PoseDataset(root, "train", **kw, p_sensor=1.0, sensor_camera=cam)[0]["stokes"]
+    )
+    test_kw = dict(input_res=16, output_res=4, train=False, sensor_camera=cam)
+    ev = [PoseDataset(root, "train", **test_kw, p_sensor=p)[0] for p in (0, 1)]
+    np.testing.assert_array_equal(ev[0]["stokes"], ev[1]["stokes"])
+    with pytest.raises(ValueError, match="needs a sensor_camera"):
+        PoseDataset(root, "train", train=True, p_sensor=0.5)
+    with pytest.raises(ValueError, match="source 'pol'"):
+        PoseDataset(root, "train", train=True, source="raw", p_sensor=0.5, sensor_camera=cam)
+    with pytest.raises(ValueError, match=r"p_sensor: .*\[0, 1\]"):
+        PoseDataset(root, "train", train=True, p_sensor=2.0, sensor_camera=cam)
+    odd = make_tiny_dataset(tmp_path / "odd", n_frames=1, width=66)
+    with pytest.raises(ValueError, match="does not tile 66x48"):
+        PoseDataset(odd, "train", train=True, p_sensor=0.5, sensor_camera=cam)

@@ -29,6 +29,7 @@ from datagen.layout import atomic_write_bytes, atomic_write_with, to_json_bytes
 from ..checkpoint import CheckpointError, load_weights_only, resume_from, rng_state, set_rng_state
 from ..data import DeterministicSampler
 from ..runlog import plot_curves, write_metrics
+from ..sensor_aug import camera_model
 from .data import DetectionDataset, collate_frames
 from .model import DetectorConfig, build_detector
 
@@ -152,12 +153,6 @@ def from_dict(d: dict) -> DetectTrainConfig:
     return cfg
 
 
-def _camera(d: dict | None):
-    from polarimetry.sensor import CameraModel
-
-    return None if d is None else CameraModel.from_dict(d)
-
-
 def lr_at(step: int, cfg: DetectTrainConfig) -> float:
     """Linear warm-up from 1 % over ``warmup_steps`` (at most a fifth of the run), then cosine."""
     warm = min(cfg.warmup_steps, cfg.steps // 5)
@@ -260,7 +255,7 @@ class DetectTrainer:
             seed=cfg.seed,
             p_background=cfg.background,
             p_sensor=cfg.sensor,
-            sensor_camera=_camera(cfg.sensor_camera),
+            sensor_camera=camera_model(cfg.sensor_camera),
             **kw,
         )
         self.obj_ids = list(self.train_set.obj_ids)
