@@ -50,7 +50,10 @@ lock: setup
 # views ranked by the predicted normals and mask and the measured AoLP, whichever explains the AoLP
 # best; template: the best view by the maps alone; net: the network's everywhere). MODALITY=rgb
 # defaults to template, so that the rgb row of Table 1 reads no polarisation at test time either.
+# SENSOR_CAMERA=DIR: half the training frames seen through the camera model of the dataset DIR first
+# (pretrain --sensor 0.5 --sensor-camera DIR, e.g. the captures of make selfsup-cpu; docs/selfsup.md).
 OUT        ?=
+SENSOR_CAMERA ?=
 MODALITY   ?= polrgb+phyn
 NORMALS    ?= 1
 SEED       ?= 0
@@ -59,7 +62,8 @@ TRANSLATION ?=
 ROTATION    ?= $(if $(filter rgb,$(MODALITY)),template,aolp)
 TEACHER_FLAGS = --preset cpu-small --modality $(MODALITY) --seed $(SEED) \
   $(if $(filter 0,$(NORMALS)),--no-normals,) \
-  $(if $(filter 1,$(PRETRAINED)),--set model.backbone=efficientnet_lite0 --set model.pretrained_path=auto,)
+  $(if $(filter 1,$(PRETRAINED)),--set model.backbone=efficientnet_lite0 --set model.pretrained_path=auto,) \
+  $(if $(SENSOR_CAMERA),--sensor 0.5 --sensor-camera $(SENSOR_CAMERA),)
 teacher-cpu: setup
 	@set -e; out="$(or $(OUT),runs/teacher-cpu)"; p6d="$(CURDIR)/$(VENV)/bin/polar6d"; mkdir -p "$$out"; \
 	stage() { name=$$1; shift; t0=$$(date +%s); echo "teacher-cpu: $$name ..."; "$$@"; \
@@ -82,7 +86,9 @@ teacher-cpu: setup
 # finished `make teacher-cpu` (read only); without it one runs into $(OUT)/teacher first. Reruns resume.
 # CAPTURE_CONFIG: another target domain; STUDENT_FLAGS: extra flags of the lower and upper bounds'
 # pretrain (the upper bound starts from the lower one, so model flags must be the same; its length
-# stays FT_STEPS); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
+# stays FT_STEPS); LOWER_FLAGS: extra flags of the lower bound's pretrain only (LOWER_FLAGS="--sensor 0.5
+# --sensor-camera DIR/capture": half its synthetic frames through the captures' camera model, the
+# upper bound then starting from that student); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
 # an ablation row); TRANSLATION=site|box: the four predicts of the capture test split (default site);
 # ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
 # (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
@@ -95,6 +101,7 @@ TEACHER        ?=
 FT_STEPS       ?= 600
 CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
 STUDENT_FLAGS  ?=
+LOWER_FLAGS    ?=
 FT_FLAGS       ?=
 ABLATIONS      ?= 0
 TRAIN_BOXES    ?= detect
@@ -129,7 +136,7 @@ selfsup-cpu: setup
 	if [ "$(TRAIN_BOXES)" = gt ]; then \
 	  stage "gt boxes train" "$$p6d" detect gt --data "$$out/capture" --split train --out "$$dtrain"; fi; \
 	stage lower "$$p6d" pretrain --preset student-cpu --data "$$teacher/data" --out "$$out/student_lower" \
-	  --seed $(SEED) $(STUDENT_FLAGS) $$(resume "$$out/student_lower"); \
+	  --seed $(SEED) $(STUDENT_FLAGS) $(LOWER_FLAGS) $$(resume "$$out/student_lower"); \
 	stage selfsup "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
 	  --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
 	  --steps $(FT_STEPS) $(FT_FLAGS) --out "$$out/student_selfsup" $$(resume "$$out/student_selfsup"); \
