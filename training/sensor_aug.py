@@ -7,7 +7,8 @@ a detector trained on clean frames far more AP50 than the scene's own shift (doc
 share of the training frames goes through the same camera: ``simulate_sensor`` and then
 ``stokes_from_raw``, the one implementation of each direction that the renderer's ``raw/`` output
 and every ``--source raw`` reader use. Only the camera model is needed (a capture's
-``dataset.json``), no labels of the captures.
+``dataset.json``), no labels of the captures. The detector's frames (``detect train --sensor``) and the
+pose crops' frames (``pretrain --sensor``, ``PoseDataset(p_sensor=...)``) go through it alike.
 
 The exposure is drawn per frame, log-uniform over ``EXPOSURE_RANGE`` times the camera's own: the
 noise level follows the light that reaches the sensor, which varies between scenes and captures.
