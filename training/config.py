@@ -343,10 +343,10 @@ class TrainConfig(_Section):
     @model_validator(mode="after")
     def _sensor_needs_a_camera(self) -> TrainConfig:
         if self.sensor_camera is not None:
-            from polarimetry.sensor import CameraModel
+            from .sensor_aug import camera_model
 
             try:
-                CameraModel.from_dict(self.sensor_camera)
+                camera_model(self.sensor_camera)
             except (TypeError, ValueError, KeyError) as e:
                 raise _Invalid("sensor_camera", f"not a sensor camera model ({e})") from None
         if self.sensor > 0:

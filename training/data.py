@@ -44,7 +44,7 @@ from eval.symmetry import axis_angle_matrix, symmetry_transforms
 from .augment import AugmentConfig, augment_stokes
 from .crops import crop_coords2d, crop_intrinsics, roi_dzi, roi_fixed, warp_linear, warp_nearest
 from .pose import ego_to_allo, matrix_to_rot6d, site_encode
-from .sensor_aug import check_frame_size, sensor_roundtrip
+from .sensor_aug import sensor_roundtrip, sensor_share
 
 __all__ = ["PoseDataset", "SampleRef", "collate", "build_loader", "DeterministicSampler"]
 __all__ += ["model_points_subset", "symmetry_rotations", "read_detections", "canonical_symmetry"]
@@ -280,7 +280,8 @@ class PoseDataset(Dataset):
             self.camera_model = self.reader.sensor_camera()
             if self.camera_model is None:
                 raise ValueError(f"{self.reader.root}: source='raw' needs a sensor camera in dataset.json")
-        self._init_sensor(p_sensor, sensor_camera)
+        self.p_sensor = sensor_share(p_sensor, sensor_camera, source, self.train, self.reader, split)
+        self.sensor_camera = sensor_camera
 
         objects, infos = self.reader.objects(), self.reader.models_info()
         self.model_obj_ids = sorted(infos)
@@ -372,24 +373,6 @@ class PoseDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.samples)
-
-    def _init_sensor(self, p_sensor: float, sensor_camera) -> None:
-        if not 0.0 <= p_sensor <= 1.0:
-            raise ValueError(f"p_sensor: expected a share in [0, 1], got {p_sensor}")
-        self.p_sensor = float(p_sensor) if self.train else 0.0
-        self.sensor_camera = sensor_camera
-        if self.p_sensor == 0:
-            return
-        if sensor_camera is None:
-            raise ValueError("p_sensor > 0 needs a sensor_camera")
-        if self.source != "pol":  # raw frames already come through a camera
-            raise ValueError(
-                f"p_sensor > 0 simulates a camera on clean frames: it needs source 'pol', not '{self.source}'"
-            )
-        frames = self.reader.frames(self.split) if (self.reader.root / self.split).is_dir() else []
-        if frames:
-            c = self.reader.camera(self.split, *frames[0])
-            check_frame_size(sensor_camera, c["height"], c["width"], f"{self.reader.root / self.split}")
 
     # -------------------------------------------------------------------------------- sample
     def full_stokes(self, scene_id: int, im_id: int) -> np.ndarray:

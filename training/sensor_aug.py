@@ -23,7 +23,7 @@ import numpy as np
 
 from polarimetry.sensor import CameraModel, simulate_sensor, stokes_from_raw
 
-__all__ = ["EXPOSURE_RANGE", "camera_model", "check_frame_size", "sensor_roundtrip"]
+__all__ = ["EXPOSURE_RANGE", "camera_model", "check_frame_size", "sensor_share", "sensor_roundtrip"]
 
 EXPOSURE_RANGE = (0.5, 2.0)
 """factor on the camera's exposure_e (electrons per radiance unit), drawn log-uniform per frame"""
@@ -42,6 +42,30 @@ def check_frame_size(camera: CameraModel, height: int, width: int, where: str) -
             f"{where}: the sensor camera's {b}x{b} mosaic cell ({camera.mosaic_pattern.name}) does not "
             f"tile {width}x{height} frames"
         )
+
+
+def sensor_share(
+    p_sensor: float, camera: CameraModel | None, source: str, train: bool, reader, split: str
+) -> float:
+    """The share of a dataset's draws to simulate (0 unless training), after checking it can be done:
+    a share in [0, 1], a camera, clean ``pol`` frames, and frames of ``reader``'s ``split`` (a
+    ``DatasetReader``; the first frame's size) that the camera's mosaic tiles. ValueError otherwise."""
+    if not 0.0 <= p_sensor <= 1.0:
+        raise ValueError(f"p_sensor: expected a share in [0, 1], got {p_sensor}")
+    p = float(p_sensor) if train else 0.0
+    if p == 0:
+        return p
+    if camera is None:
+        raise ValueError("p_sensor > 0 needs a sensor_camera")
+    if source != "pol":  # raw frames already come through a camera
+        raise ValueError(
+            f"p_sensor > 0 simulates a camera on clean frames: it needs source 'pol', not '{source}'"
+        )
+    frames = reader.frames(split) if (reader.root / split).is_dir() else []
+    if frames:
+        c = reader.camera(split, *frames[0])
+        check_frame_size(camera, c["height"], c["width"], f"{reader.root / split}")
+    return p
 
 
 def sensor_roundtrip(

@@ -34,7 +34,7 @@ from datagen.reader import DatasetReader
 
 from ..augment import AugmentConfig, augment_stokes
 from ..background import BackgroundConfig, paste_background
-from ..sensor_aug import check_frame_size, sensor_roundtrip
+from ..sensor_aug import sensor_roundtrip, sensor_share
 from .model import detector_input
 
 __all__ = ["DetectionDataset", "xywh_to_xyxy", "xyxy_to_xywh", "collate_frames", "SOURCES"]
@@ -122,18 +122,8 @@ class DetectionDataset(Dataset):
             if self.camera_model is None:
                 raise ValueError(f"{self.root}: --source raw needs a sensor camera in dataset.json")
         self.frames = self.reader.frames(split)
-        if not 0.0 <= p_sensor <= 1.0:
-            raise ValueError(f"p_sensor: expected a probability in [0, 1], got {p_sensor}")
-        self.p_sensor = float(p_sensor) if self.train else 0.0
+        self.p_sensor = sensor_share(p_sensor, sensor_camera, source, self.train, self.reader, split)
         self.sensor_camera = sensor_camera
-        if self.p_sensor > 0:
-            if sensor_camera is None:
-                raise ValueError("p_sensor > 0 needs a sensor_camera")
-            if source == "raw":  # those frames already come through a camera
-                raise ValueError("p_sensor > 0 simulates a camera on clean frames: it needs source 'pol'")
-            if self.frames:
-                c = self.reader.camera(split, *self.frames[0])
-                check_frame_size(sensor_camera, c["height"], c["width"], f"{self.root / split}")
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
