@@ -388,11 +388,21 @@ class FinetuneConfig(_Section):
     lr: float = Field(
         3e-4,
         gt=0,
-        description="Adam learning rate (constant after a linear warm-up). On make selfsup-cpu, 3e-4 "
+        description="Adam learning rate (peak, after a linear warm-up). On make selfsup-cpu, 3e-4 "
         "(3 seeds) against 1e-4 (1 seed): the can's ADD(-S) 12.2-22.4 % against 11.2 %, the mean "
         "4.2-6.4 % against 3.8 %; 1e-3 gave 3.0 %.",
     )
-    warmup_steps: int = Field(20, ge=0, description="linear warm-up steps (from lr * 0.01).")
+    warmup_steps: int = Field(
+        20, ge=0, description="linear warm-up steps (from lr * 0.01; at most a fifth of the run)."
+    )
+    schedule: Literal["constant", "cosine"] = Field(
+        "constant",
+        description="lr after the warm-up: constant | cosine (to lr * final_lr_ratio at the last step, as "
+        "the upper-bound student's pretraining). On make selfsup-cpu (with the box search), three seeds "
+        "each: can 11.2 / 13.3 / 9.2 % constant against 17.3 / 8.2 / 10.2 % cosine, bottle 18.6 / 20.6 / "
+        "11.8 against 21.6 / 14.7 / 11.8 %: no difference beyond the seed spread.",
+    )
+    final_lr_ratio: float = Field(0.0, ge=0, description="cosine: final lr as a fraction of the peak lr.")
     w_pseudo: float = Field(
         1.0, ge=0, description="weight of the pseudo-pose term (point matching against the teacher's pose)."
     )

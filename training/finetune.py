@@ -39,7 +39,7 @@ from .losses import total_loss
 from .modalities import assemble_inputs
 from .predict import ROTATIONS, TRANSLATIONS, PoseSolver, decode_pose, load_model, roi_maps
 from .runlog import plot_curves, write_metrics
-from .trainer import DistInfo, pick_device
+from .trainer import DistInfo, lr_at, pick_device
 
 __all__ = ["Finetuner", "FinetuneError", "load_render_mesh"]
 
@@ -393,7 +393,7 @@ class Finetuner:
 
     def train_step(self, batch: dict, pl: dict[str, torch.Tensor]) -> dict[str, float]:
         c = self.cfg
-        lr = c.lr * min(1.0, 0.01 + 0.99 * self.step / c.warmup_steps) if c.warmup_steps else c.lr
+        lr = lr_at(self.step, c.steps, c)
         for g in self.opt.param_groups:
             g["lr"] = lr
         self.student.train()

@@ -50,7 +50,7 @@ from .checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from .config import OptimConfig, PretrainConfig, to_dict
+from .config import FinetuneConfig, OptimConfig, PretrainConfig, to_dict
 from .head_refit import (
     CACHE_FIELDS,
     REFIT_MODEL_POINTS,
@@ -72,12 +72,15 @@ from .sensor_aug import camera_model
 LOSS_WINDOW = 50
 
 
-def lr_at(step: int, total_steps: int, cfg: OptimConfig) -> float:
+def lr_at(step: int, total_steps: int, cfg: OptimConfig | FinetuneConfig) -> float:
     """Learning rate of optimiser step ``step`` (0-based): linear warm-up from 1 % (capped at a fifth of
-    the run) then cosine to ``final_lr_ratio`` or x ``gamma`` at each milestone fraction."""
+    the run) then constant, cosine to ``final_lr_ratio`` or x ``gamma`` at each milestone fraction
+    (``cfg.schedule``)."""
     warm = min(cfg.warmup_steps, total_steps // 5)
     if step < warm:
         return cfg.lr * (0.01 + 0.99 * step / warm)
+    if cfg.schedule == "constant":
+        return cfg.lr
     if cfg.schedule == "cosine":
         p = min(1.0, (step - warm) / max(1, total_steps - warm))
         return cfg.lr * (cfg.final_lr_ratio + (1 - cfg.final_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p)))

@@ -8,7 +8,7 @@ import torch
 
 from polar6d.cli import main as cli_main
 from training.checkpoint import CheckpointError, load_checkpoint
-from training.config import resolve
+from training.config import FinetuneConfig, resolve
 from training.modalities import assemble_inputs
 from training.trainer import Trainer, lr_at
 
@@ -61,6 +61,11 @@ def test_schedule_warmup_cosine_and_step():
     paper = resolve("paper").optim
     assert lr_at(10_000, 40_000, paper) == pytest.approx(paper.lr * 0.5)  # 1/4 of the run: first halving
     assert lr_at(39_999, 40_000, paper) == pytest.approx(paper.lr * 0.125)
+    ft = FinetuneConfig()  # the fine-tuning's: warm-up 20 steps, then constant (or cosine)
+    assert ft.schedule == "constant" and lr_at(0, 600, ft) == pytest.approx(ft.lr * 0.01)
+    assert lr_at(20, 600, ft) == lr_at(599, 600, ft) == pytest.approx(ft.lr)
+    cos = ft.model_copy(update={"schedule": "cosine"})
+    assert lr_at(310, 600, cos) == pytest.approx(ft.lr * 0.5, rel=1e-2) and lr_at(600, 600, cos) == 0.0
 
 
 def test_interrupted_and_resumed_equals_uninterrupted(data, tmp_path):
