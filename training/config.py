@@ -443,6 +443,13 @@ class FinetuneConfig(_Section):
         description="with pseudo_rotation template or aolp: keep the teacher's own rotation below this "
         "match score (predict --template-min-score).",
     )
+    pseudo_box_search: bool = Field(
+        True,
+        description="run the teacher on 7 crops of each detection (its own, box scaled by 0.85 and 1.15, "
+        "shifted by +-10 % of its width or height) and keep the pose whose rendered silhouette agrees best "
+        "with the teacher's mask of that crop (the highest self-consistency IoU, which lambda_1 then maps); "
+        "false: the detection's crop only. The mask and normal targets are always the detection's crop's.",
+    )
     # 0.3 / 0.7 rather than 0.5 / 0.9: on make selfsup-cpu the stricter mapping left a mean lambda_1 of
     # 0.2, and fine-tuning on GT poses with it gained nothing either -- too few effective samples
     # (docs/selfsup.md, "what limits the fine-tuning — lambda_1's sample budget")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["bbox_center_size", "roi_fixed", "roi_dzi", "crop_affine", "crop_intrinsics"]
+__all__ = ["bbox_center_size", "scale_shift_box", "roi_fixed", "roi_dzi", "crop_affine", "crop_intrinsics"]
 __all__ += ["warp_linear", "warp_nearest", "crop_coords2d", "DZI_DEFAULTS"]
 
 # GDR-Net / PPP-Net training augmentation: scale x(1 +- 0.25), shift +- 0.25 of the box size, pad 1.5
@@ -33,6 +33,15 @@ def bbox_center_size(bbox_xywh) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"bbox: expected finite (x, y, w, h) with w, h >= 0, got {b.tolist()}")
     wh = np.maximum(b[2:], 1.0)
     return b[:2] + 0.5 * b[2:], wh
+
+
+def scale_shift_box(bbox_xywh, scale: float, shift_x: float, shift_y: float) -> tuple[float, ...]:
+    """The box (x, y, w, h) scaled by ``scale`` about its centre and moved by ``shift_x`` of its width
+    and ``shift_y`` of its height (full-image pixels)."""
+    c, _ = bbox_center_size(bbox_xywh)
+    w, h = (float(v) for v in np.asarray(bbox_xywh, np.float64)[2:])
+    cx, cy = c[0] + shift_x * w, c[1] + shift_y * h
+    return (cx - 0.5 * scale * w, cy - 0.5 * scale * h, scale * w, scale * h)
 
 
 def _clip_size(size: float, image_hw: tuple[int, int] | None) -> float:

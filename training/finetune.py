@@ -9,7 +9,10 @@
    detection the teacher's pose, its mask and normals resampled to the input resolution, the
    silhouette rendered at its own pose and lambda_1 from their IoU (``selfsup``), and ``keep``: the
    pixels no *other* detection of the frame covers according to the teacher (its masks pasted into
-   this crop) -- the occlusion handling of ``training.selfsup``.
+   this crop) -- the occlusion handling of ``training.selfsup``. With ``pseudo_box_search`` the
+   teacher also runs on six scaled and shifted crops of the detection (``BOX_SEARCH``) and the pose
+   (and IoU) of the crop whose render best explains the teacher's own mask there is kept: a detection
+   box that is off makes a poor crop, and the self-consistency tells which crop was good.
 3. **Steps.** Student forward -> pose (``decode_pose``) -> silhouettes and normals rendered at that
    pose (``DiffRenderer``, one per object, batched over the object's crops) -> the weighted terms of
    ``FinetuneConfig`` -> Adam. Run folder and checkpoints as ``pretrain``'s (``metrics.jsonl``,
@@ -20,8 +23,10 @@
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,13 +40,14 @@ from . import data as tdata
 from . import selfsup
 from .checkpoint import CheckpointError, resume_from, rng_state, save_checkpoint, set_rng_state
 from .config import FinetuneConfig, to_dict
+from .crops import scale_shift_box
 from .losses import total_loss
 from .modalities import assemble_inputs
 from .predict import ROTATIONS, TRANSLATIONS, PoseSolver, decode_pose, load_model, roi_maps
 from .runlog import plot_curves, write_metrics
 from .trainer import DistInfo, lr_at, pick_device
 
-__all__ = ["Finetuner", "FinetuneError", "load_render_mesh"]
+__all__ = ["BOX_SEARCH", "Finetuner", "FinetuneError", "load_render_mesh"]
 
 _RENDER_TERMS = ("mask", "normal", "physics", "aolp")  # the terms that need a render
 
@@ -50,11 +56,29 @@ class FinetuneError(Polar6dError):
     """An input of ``polar6d finetune`` that cannot be used (the key or file it names)."""
 
 
+# The crops of finetune.pseudo_box_search, as (scale, shift x in box widths, shift y in box heights);
+# the first is the detection's own. Picking the most self-consistent of them raised the share of right
+# pseudo poses (ADD(-S) < 0.1 d) of the capture-like can from 15 to 19 % and of the bottle from 29 to
+# 38 % (docs/selfsup.md, "the box search").
+BOX_SEARCH = ((1.0, 0.0, 0.0), (0.85, 0.0, 0.0), (1.15, 0.0, 0.0), (1.0, 0.1, 0.0), (1.0, -0.1, 0.0),
+              (1.0, 0.0, 0.1), (1.0, 0.0, -0.1))  # fmt: skip
+
+
 class _Indexed(tdata.PoseDataset):
     """PoseDataset whose samples carry their index (to look their pseudo labels up)."""
 
     def __getitem__(self, i: int) -> dict:
         return {**super().__getitem__(i), "index": np.int64(i)}
+
+
+def _moved(ds: _Indexed, scale: float, shift_x: float, shift_y: float) -> _Indexed:
+    """``ds`` with every sample's box scaled and shifted (``crops.scale_shift_box``); ``ds`` itself for
+    the identity."""
+    if (scale, shift_x, shift_y) == (1.0, 0.0, 0.0):
+        return ds
+    out = copy.copy(ds)
+    out.samples = [replace(r, bbox=scale_shift_box(r.bbox, scale, shift_x, shift_y)) for r in ds.samples]
+    return out
 
 
 def set_cpu_threads(n: int) -> None:
@@ -158,8 +182,6 @@ class Finetuner:
         self.opt = torch.optim.Adam(self.student.parameters(), lr=cfg.lr)
         self.ema = None
         if cfg.ema_decay > 0:  # the mean teacher starts as the student it averages
-            import copy
-
             self.ema = copy.deepcopy(self.student).eval().requires_grad_(False)
         self.step = 0
         if state is not None:
@@ -280,6 +302,7 @@ class Finetuner:
         # the pose solver the labels were made with: a cache from another setting is rebuilt
         solver_key = [ROTATIONS.index(c.pseudo_rotation), TRANSLATIONS.index(c.pseudo_translation)]
         solver_key.append(c.pseudo_template_min_score if c.pseudo_rotation != "net" else 0.0)
+        solver_key.append(float(c.pseudo_box_search))
         if path.is_file():
             try:
                 pl = torch.load(path, weights_only=True)
@@ -289,44 +312,70 @@ class Finetuner:
                     return {k: v for k, v in pl.items() if k not in ("n", "solver", "lambda1")}
             except Exception as e:  # a broken cache is rebuilt, not trusted
                 warnings.warn(f"{path}: unreadable ({type(e).__name__}); recomputing", stacklevel=2)
-        r, tm = self.res, self.tcfg.model
-        loader = tdata.build_loader(self.ds, 16, shuffle=False, seed=0, epoch=0, num_workers=self.cfg.workers)
-        it = loader
-        if self.progress:
-            from tqdm import tqdm
-
-            it = tqdm(loader, desc="pseudo labels", unit="batch", dynamic_ncols=True)
-        rows: dict[str, list] = {k: [] for k in ("R", "t_m", "mask", "normals", "rendered", "roi", "frame")}
         solver = PoseSolver(
             self.data_root, self.ds.reader, self.ds.obj_ids, c.pseudo_rotation, c.pseudo_translation,
             template_min_score=c.pseudo_template_min_score, progress=self.progress,
         )  # fmt: skip
+        crops = BOX_SEARCH if c.pseudo_box_search else BOX_SEARCH[:1]
+        passes = [
+            self._teacher_pass(_moved(self.ds, *crop), solver, f"pseudo labels {k + 1}/{len(crops)}")
+            for k, crop in enumerate(crops)
+        ]
+        own = passes[0]  # the detection's crop: the one the student sees
+        ious = torch.stack([p["iou"] for p in passes], 1)  # (N, crops)
+        best = ious.argmax(1)  # the first of equals: the detection's own crop
+        pick = torch.arange(len(best))
+        pl = {k: own[k] for k in ("mask", "normals", "keep")}
+        pl["R"] = torch.stack([p["R"] for p in passes], 1)[pick, best]
+        pl["t_m"] = torch.stack([p["t_m"] for p in passes], 1)[pick, best]
+        pl["iou"] = ious[pick, best]
+        rendered = own["rendered"]
+        if len(passes) > 1:  # the chosen pose's silhouette in the student's crop
+            rendered = torch.cat([
+                self._render(pl["R"][j], pl["t_m"][j], own["K_crop"][j], own["obj_id"][j], seed=0)[0].cpu()
+                for j in torch.split(pick, 16)
+            ]) > 0.5  # fmt: skip
+        pl["cover"] = selfsup.mask_coverage(own["mask"] > 0.5, rendered, own["keep"])
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        made_with = torch.tensor(solver_key, dtype=torch.float64)
+        cache = {**pl, "n": torch.tensor(len(self.ds)), "solver": made_with}
+        atomic_write_with(path, lambda tmp: torch.save(cache, tmp), suffix=".tmp")
+        return pl
+
+    def _teacher_pass(self, ds: _Indexed, solver: PoseSolver, desc: str) -> dict[str, torch.Tensor]:
+        """The teacher on every crop of ``ds``: its pose (as predict would write it), mask and normals
+        resampled to the input resolution, the silhouette rendered at its pose and their IoU over
+        ``keep``. Shapes: R (N, 3, 3), t_m (N, 3), mask (N, r, r), normals (N, r, r, 3), rendered /
+        keep (N, r, r) bool, iou (N,), K_crop (N, 3, 3), obj_id (N,)."""
+        r, tm = self.res, self.tcfg.model
+        loader = tdata.build_loader(ds, 16, shuffle=False, seed=0, epoch=0, num_workers=self.cfg.workers)
+        it = loader
+        if self.progress:
+            from tqdm import tqdm
+
+            it = tqdm(loader, desc=desc, unit="batch", dynamic_ncols=True)
+        keys = ("R", "t_m", "mask", "normals", "rendered", "K_crop", "obj_id")
+        rows: dict[str, list] = {k: [] for k in keys}
+        rois, frames = [], []
         for raw in it:
             batch = assemble_inputs(raw, tm.modality, self.device)
             out = self.teacher(batch, batch["coords2d"], batch["obj_index"], batch["extent_m"])
-            R, t_m = (a.to(self.device) for a in solver(out, batch))  # as predict would write it
+            R, t_m = (a.to(self.device) for a in solver(out, batch))
             n, mask = (torch.from_numpy(a) for a in roi_maps(out, r))  # resampled as predict's ROI maps
             rendered, _, _ = self._render(R, t_m, batch["K_crop"], batch["obj_id"], seed=0)
             rows["R"].append(R.float().cpu())
             rows["t_m"].append(t_m.float().cpu())
             rows["mask"].append(mask)
             rows["normals"].append(n)
-            rows["rendered"].append(rendered.cpu())
-            rows["roi"] += list(
-                zip(batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu())
-            )
-            rows["frame"] += list(zip(batch["scene_id"].tolist(), batch["im_id"].tolist()))
-        pl = {k: torch.cat(v) for k, v in rows.items() if k not in ("roi", "frame")}
-        pl["keep"] = self._keep(pl["mask"], rows["roi"], rows["frame"])
-        teacher_visible = pl["mask"] > 0.5
-        rendered = pl.pop("rendered") > 0.5
-        pl["iou"] = selfsup.masked_iou(rendered, teacher_visible, pl["keep"])
-        pl["cover"] = selfsup.mask_coverage(teacher_visible, rendered, pl["keep"])
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        made_with = torch.tensor(solver_key, dtype=torch.float64)
-        cache = {**pl, "n": torch.tensor(len(self.ds)), "solver": made_with}
-        atomic_write_with(path, lambda tmp: torch.save(cache, tmp), suffix=".tmp")
-        return pl
+            rows["rendered"].append(rendered.cpu() > 0.5)
+            rows["K_crop"].append(batch["K_crop"].cpu())
+            rows["obj_id"].append(batch["obj_id"].cpu())
+            rois += list(zip(batch["roi_center_px"].double().cpu(), batch["roi_size_px"].double().cpu()))
+            frames += list(zip(batch["scene_id"].tolist(), batch["im_id"].tolist()))
+        p = {k: torch.cat(v) for k, v in rows.items()}
+        p["keep"] = self._keep(p["mask"], rois, frames)
+        p["iou"] = selfsup.masked_iou(p["rendered"], p["mask"] > 0.5, p["keep"])
+        return p
 
     def _keep(self, masks: torch.Tensor, rois: list, frames: list) -> torch.Tensor:
         """Pixels of each crop that no other detection of its frame covers (teacher mask > 0.5).

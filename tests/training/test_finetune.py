@@ -18,7 +18,7 @@ from training import selfsup
 from training.checkpoint import load_checkpoint
 from training.config import FinetuneConfig, resolve
 from training.data import PoseDataset, build_loader
-from training.finetune import Finetuner
+from training.finetune import BOX_SEARCH, Finetuner
 from training.modalities import assemble_inputs
 from training.predict import predict
 from training.trainer import Trainer
@@ -126,7 +126,7 @@ def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_pa
     reused."""
     captures, dets, teacher, student = setup
     run = tmp_path / "r"
-    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu")
+    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu", pseudo_box_search=False)  # predict's crops
     site = Finetuner(teacher, student, captures, "train", dets, run, cfg, progress=False).pseudo_labels()
     update = {"pseudo_translation": "box", "pseudo_rotation": rotation, "pseudo_template_min_score": -1.0}
     cfg_box = cfg.model_copy(update=update)  # -1: every crop's rotation a candidate's (tiny teacher)
@@ -145,6 +145,48 @@ def test_box_pseudo_translation_is_predicts_and_rebuilds_the_cache(setup, tmp_pa
         e = by_key[(ref.scene_id, ref.im_id, ref.obj_id)]
         np.testing.assert_allclose(box["t_m"][i].double().numpy() * 1e3, e.t_mm, atol=1e-3)
         np.testing.assert_allclose(box["R"][i].double().numpy(), e.R, atol=1e-5)
+
+
+def test_box_search_keeps_the_pose_of_the_most_self_consistent_crop(setup, tmp_path):
+    """finetune.pseudo_box_search: each pseudo pose is predict's pose on one of the seven moved boxes
+    (scaled 0.85 / 1.15, shifted +-10 % of w or h; predict the independent reference), the one whose
+    self-consistency IoU is highest; the mask and normal targets stay the detection crop's, and a
+    cache made without the search is rebuilt."""
+    captures, dets, teacher, student = setup
+    run = tmp_path / "r"
+    cfg = FinetuneConfig(steps=1, batch_size=2, device="cpu", pseudo_box_search=False)
+    own = Finetuner(teacher, student, captures, "train", dets, run, cfg, progress=False).pseudo_labels()
+    search = cfg.model_copy(update={"pseudo_box_search": True})
+    ft = Finetuner(teacher, student, captures, "train", dets, run, search, progress=False)
+    found = ft.pseudo_labels()
+    torch.testing.assert_close(found["mask"], own["mask"])
+    torch.testing.assert_close(found["normals"], own["normals"])
+    assert torch.all(found["iou"] >= own["iou"])  # the detection's own crop is one of the seven
+
+    per_crop = []  # (N, 3, 3) rotations predict writes for the boxes moved by each BOX_SEARCH entry
+    for k, (scale, sx, sy) in enumerate(BOX_SEARCH):
+        moved = []
+        for d in json.loads(dets.read_text()):
+            xy, wh = np.array(d["bbox"][:2]), np.array(d["bbox"][2:])
+            c = xy + wh * 0.5 + wh * [sx, sy]
+            wh = wh * scale
+            moved.append({**d, "bbox": [*(c - wh / 2).tolist(), *wh.tolist()]})
+        (tmp_path / f"d{k}.json").write_text(json.dumps(moved))
+        predict(teacher, captures, "train", tmp_path / f"p{k}.csv", detections=tmp_path / f"d{k}.json",
+                labels=False, progress=False, min_score=cfg.min_score,
+                best_per_object=cfg.best_per_object)  # fmt: skip
+        by_key = {(e.scene_id, e.im_id, e.obj_id): e for e in read_bop_results(tmp_path / f"p{k}.csv")}
+        per_crop.append([by_key[(r.scene_id, r.im_id, r.obj_id)] for r in ft.ds.samples])
+    chosen = []
+    for i in range(len(ft.ds)):
+        dists = [np.abs(found["R"][i].double().numpy() - crop[i].R).max() for crop in per_crop]
+        k = int(np.argmin(dists))
+        assert dists[k] < 1e-5, dists  # the pose is predict's at one of the crops
+        np.testing.assert_allclose(found["t_m"][i].double().numpy() * 1e3, per_crop[k][i].t_mm, atol=1e-3)
+        chosen.append(k)
+        if k != 0:  # chosen over the detection's crop only for a strictly higher IoU
+            assert found["iou"][i] > own["iou"][i]
+    assert any(k != 0 for k in chosen)  # on this fixture a moved crop explains the teacher's mask better
 
 
 def test_cached_pseudo_labels_take_lambda1_from_this_runs_mapping(setup, tmp_path):
