@@ -61,8 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--sensor-camera",
         type=Path,
         default=None,
-        metavar="DIR",
-        help="a dataset (e.g. the captures) whose dataset.json holds the target camera's sensor model",
+        metavar="DIR|YAML",
+        help="the target camera's sensor model: a dataset whose dataset.json holds it (e.g. the captures) "
+        "or the scene config that renders them (its sensor section)",
     )
     t.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -116,12 +117,29 @@ def _overrides(args) -> dict:
 
 
 def sensor_camera_dict(root: Path) -> dict:
-    """The sensor camera of the dataset ``root`` as a CameraModel dict; UserError naming the file."""
+    """The sensor camera of ``root`` as a CameraModel dict: a dataset folder (its dataset.json) or a
+    scene config (its ``sensor`` section, so a camera can be simulated before its captures are
+    rendered); UserError naming the file."""
     from datagen.reader import DatasetReader
     from polar6d.cli import UserError
 
+    if root.is_file():
+        from datagen.config import ConfigError, load_config
+        from polarimetry.sensor import CameraModel
+
+        try:
+            d = load_config(root).sensor_camera_dict()
+        except ConfigError as e:
+            raise UserError(str(e), f"--sensor-camera {root}") from e
+        if d is None:
+            raise UserError("has no sensor section (a scene config that writes raw/ mosaics has one)",
+                            str(root))  # fmt: skip
+        try:
+            return CameraModel.from_dict(d).to_dict()
+        except (TypeError, ValueError, KeyError) as e:
+            raise UserError(f"sensor: {e}", str(root)) from e
     if not root.is_dir():
-        raise UserError("not a dataset folder", f"--sensor-camera {root}")
+        raise UserError("not a dataset folder or scene config", f"--sensor-camera {root}")
     camera = DatasetReader(root).sensor_camera()
     if camera is None:
         raise UserError("has no sensor_camera (a dataset rendered or ingested with raw/ mosaics has one)",

@@ -74,8 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--sensor-camera",
         type=Path,
         default=None,
-        metavar="DIR",
-        help="a dataset (e.g. the captures) whose dataset.json holds the target camera of --sensor",
+        metavar="DIR|YAML",
+        help="the target camera of --sensor: a dataset whose dataset.json holds it (e.g. the captures) or "
+        "the scene config that renders them (its sensor section)",
     )
     p.add_argument(
         "--no-normals", action="store_true", help="switch the normals off: " + _help("model.use_normals")

@@ -46,6 +46,22 @@ def test_reference_complete(reference):
     assert all(f["validation"]["finite"] for f in man["frames"])  # validate_render ran on every frame
 
 
+def test_sensor_camera_of_a_scene_config_is_its_datasets(reference, tmp_path):
+    """--sensor-camera takes the scene config as well as the dataset it renders: the same camera, so a
+    teacher can be trained through the captures' camera before they exist; a config without a sensor
+    section is refused naming it."""
+    from polar6d.cli import UserError
+    from training.cli_detect import sensor_camera_dict
+
+    cfg, root = reference
+    written = layout.read_json(root / layout.MANIFEST)["sensor_camera"]
+    assert sensor_camera_dict(cfg) == sensor_camera_dict(root) == written
+    bare = write_config(tmp_path / "bare.yaml", {k: v for k, v in TINY.items() if k != "sensor"})
+    with pytest.raises(UserError, match="no sensor section") as e:
+        sensor_camera_dict(bare)
+    assert "bare.yaml" in str(e.value)
+
+
 def test_one_worker_two_threads_identical(reference, tmp_path):
     cfg, root = reference
     res = generate(cfg, tmp_path / "ds", workers=1, render_threads=2, progress=False)
