@@ -50,8 +50,9 @@ lock: setup
 # views ranked by the predicted normals and mask and the measured AoLP, whichever explains the AoLP
 # best; template: the best view by the maps alone; net: the network's everywhere). MODALITY=rgb
 # defaults to template, so that the rgb row of Table 1 reads no polarisation at test time either.
-# SENSOR_CAMERA=DIR: half the training frames seen through the camera model of the dataset DIR first
-# (pretrain --sensor 0.5 --sensor-camera DIR, e.g. the captures of make selfsup-cpu; docs/selfsup.md).
+# SENSOR_CAMERA=DIR|YAML: half the training frames seen through a target camera model first (pretrain
+# --sensor 0.5 --sensor-camera DIR|YAML: a dataset with raw/ mosaics, or the scene config that renders
+# one, e.g. SENSOR_CAMERA=scenes/capture_like_cpu.yaml for the teacher of make selfsup-cpu; docs/selfsup.md).
 OUT        ?=
 SENSOR_CAMERA ?=
 MODALITY   ?= polrgb+phyn
@@ -83,12 +84,14 @@ teacher-cpu: setup
 # and detect the captures' splits, train the student on synthetic data only (lower bound), fine-tune it
 # on the unlabelled capture train split (self-supervised) and on its labels (upper bound), predict the
 # capture test split with all four and print Table 3 ($(OUT)/table3.json). TEACHER=TDIR: the OUT of a
-# finished `make teacher-cpu` (read only); without it one runs into $(OUT)/teacher first. Reruns resume.
+# finished `make teacher-cpu` (read only; the measured Table 3 used `make teacher-cpu
+# SENSOR_CAMERA=scenes/capture_like_cpu.yaml`); without it one runs into $(OUT)/teacher first, with
+# SENSOR_CAMERA=$(CAPTURE_CONFIG). Reruns resume.
 # CAPTURE_CONFIG: another target domain; STUDENT_FLAGS: extra flags of the lower and upper bounds'
 # pretrain (the upper bound starts from the lower one, so model flags must be the same; its length
-# stays FT_STEPS); LOWER_FLAGS: extra flags of the lower bound's pretrain only (LOWER_FLAGS="--sensor 0.5
-# --sensor-camera DIR/capture": half its synthetic frames through the captures' camera model, the
-# upper bound then starting from that student); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
+# stays FT_STEPS); LOWER_FLAGS: extra flags of the lower bound's pretrain only (default "--sensor 0.5
+# --sensor-camera DIR/capture": half its synthetic frames through the captures' camera model, as the
+# teacher's and the detector's, the upper bound then starting from that student); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
 # an ablation row); TRANSLATION=site|box: the four predicts of the capture test split (default site);
 # ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
 # (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
@@ -101,7 +104,7 @@ TEACHER        ?=
 FT_STEPS       ?= 600
 CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
 STUDENT_FLAGS  ?=
-LOWER_FLAGS    ?=
+LOWER_FLAGS    ?= --sensor 0.5 --sensor-camera $$out/capture
 FT_FLAGS       ?=
 ABLATIONS      ?= 0
 TRAIN_BOXES    ?= detect
@@ -122,7 +125,8 @@ selfsup-cpu: setup
 	if [ -n "$$prev" ] && [ "$$prev" != "$(TRAIN_BOXES)" ]; then \
 	  echo "selfsup-cpu: $$out was fine-tuned with TRAIN_BOXES=$$prev; use another OUT"; exit 2; fi; \
 	mkdir -p "$$out"; echo "$(TRAIN_BOXES)" > "$$out/train_boxes"; \
-	if [ -z "$$teacher" ]; then stage teacher $(MAKE) --no-print-directory teacher-cpu OUT="$$out/teacher"; \
+	if [ -z "$$teacher" ]; then stage teacher $(MAKE) --no-print-directory teacher-cpu OUT="$$out/teacher" \
+	  SENSOR_CAMERA=$(CAPTURE_CONFIG); \
 	  teacher="$$out/teacher"; fi; \
 	tckpt="$$teacher/run/checkpoints/best.pt"; \
 	[ -f "$$tckpt" ] || { echo "selfsup-cpu: $$tckpt: no teacher (run make teacher-cpu OUT=$$teacher)"; exit 2; }; \
