@@ -399,8 +399,8 @@ class FinetuneConfig(_Section):
         "constant",
         description="lr after the warm-up: constant | cosine (to lr * final_lr_ratio at the last step, as "
         "the upper-bound student's pretraining). On make selfsup-cpu (with the box search), three seeds "
-        "each: can 11.2 / 13.3 / 9.2 % constant against 17.3 / 8.2 / 10.2 % cosine, bottle 18.6 / 20.6 / "
-        "11.8 against 21.6 / 14.7 / 11.8 %: no difference beyond the seed spread.",
+        "each: can 12.2 / 16.3 / 12.2 % constant against 17.3 / 8.2 / 10.2 % cosine, bottle 18.6 / 20.6 / "
+        "10.8 against 21.6 / 14.7 / 11.8 %: no difference beyond the seed spread.",
     )
     final_lr_ratio: float = Field(0.0, ge=0, description="cosine: final lr as a fraction of the peak lr.")
     w_pseudo: float = Field(
