@@ -331,10 +331,11 @@ class Finetuner:
         pl["iou"] = ious[pick, best]
         rendered = own["rendered"]
         if len(passes) > 1:  # the chosen pose's silhouette in the student's crop
-            rendered = torch.cat([
-                self._render(pl["R"][j], pl["t_m"][j], own["K_crop"][j], own["obj_id"][j], seed=0)[0].cpu()
-                for j in torch.split(pick, 16)
-            ]) > 0.5  # fmt: skip
+            parts = []
+            for j in torch.split(pick, 16):
+                args = (pl["R"][j], pl["t_m"][j], own["K_crop"][j], own["obj_id"][j])
+                parts.append(self._render(*(a.to(self.device) for a in args), seed=0)[0].cpu())
+            rendered = torch.cat(parts) > 0.5
         pl["cover"] = selfsup.mask_coverage(own["mask"] > 0.5, rendered, own["keep"])
         self.run_dir.mkdir(parents=True, exist_ok=True)
         made_with = torch.tensor(solver_key, dtype=torch.float64)
