@@ -37,6 +37,15 @@ def _structure_of(*paths: Path):
         raise DatasetError(f"{what}: unexpected layout ({type(e).__name__}: {e})") from None
 
 
+def config_sensor_camera(config_path: str | Path) -> dict | None:
+    """The sensor camera (a ``CameraModel`` dict) that the scene config renders raw/ mosaics with, None
+    without a ``sensor`` section: the camera of a dataset before it is rendered. A bad config raises
+    ``ConfigError`` naming the key."""
+    from .config import load_config
+
+    return load_config(config_path).sensor_camera_dict()
+
+
 class DatasetReader:
     """Random access to one dataset folder; cheap to pickle (DataLoader workers), caches the JSONs."""
 

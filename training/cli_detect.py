@@ -120,16 +120,16 @@ def sensor_camera_dict(root: Path) -> dict:
     """The sensor camera of ``root`` as a CameraModel dict: a dataset folder (its dataset.json) or a
     scene config (its ``sensor`` section, so a camera can be simulated before its captures are
     rendered); UserError naming the file."""
-    from datagen.reader import DatasetReader
+    from datagen.reader import DatasetReader, config_sensor_camera
     from polar6d.cli import UserError
+    from polar6d.errors import Polar6dError
 
     if root.is_file():
-        from datagen.config import ConfigError, load_config
         from polarimetry.sensor import CameraModel
 
         try:
-            d = load_config(root).sensor_camera_dict()
-        except ConfigError as e:
+            d = config_sensor_camera(root)
+        except Polar6dError as e:  # a bad scene config (ConfigError naming the key)
             raise UserError(str(e), f"--sensor-camera {root}") from e
         if d is None:
             raise UserError("has no sensor section (a scene config that writes raw/ mosaics has one)",
