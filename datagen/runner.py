@@ -139,13 +139,7 @@ def _sensor_camera_dict(cfg) -> dict | None:
     """The config's polarisation camera model (a CameraModel dict) when raw/ is wanted, else None."""
     if cfg.sensor is None or not cfg.sensor.raw:
         return None
-    from polarimetry.sensor import CameraModel
-
-    d = cfg.sensor_camera_dict()
-    try:
-        return CameraModel.from_dict(d).to_dict()
-    except (TypeError, ValueError, KeyError) as e:
-        raise GenerateError(str(e), "sensor") from e
+    return cfg.sensor_camera_dict()
 
 
 def _start_dataset(

@@ -125,8 +125,6 @@ def sensor_camera_dict(root: Path) -> dict:
     from polar6d.errors import Polar6dError
 
     if root.is_file():
-        from polarimetry.sensor import CameraModel
-
         try:
             d = config_sensor_camera(root)
         except Polar6dError as e:  # a bad scene config (ConfigError naming the key)
@@ -134,10 +132,7 @@ def sensor_camera_dict(root: Path) -> dict:
         if d is None:
             raise UserError("has no sensor section (a scene config that writes raw/ mosaics has one)",
                             str(root))  # fmt: skip
-        try:
-            return CameraModel.from_dict(d).to_dict()
-        except (TypeError, ValueError, KeyError) as e:
-            raise UserError(f"sensor: {e}", str(root)) from e
+        return d
     if not root.is_dir():
         raise UserError("not a dataset folder or scene config", f"--sensor-camera {root}")
     camera = DatasetReader(root).sensor_camera()

@@ -517,12 +517,16 @@ class SceneConfig(Section):
         return camera_intrinsics(self.camera)
 
     def sensor_camera_dict(self) -> dict | None:
-        """The ``polarimetry.sensor.CameraModel`` dict of the sensor section (preset + overrides), or None."""
+        """The ``polarimetry.sensor.CameraModel`` dict of the sensor section (preset + overrides, in
+        ``CameraModel.to_dict``'s normal form, as dataset.json records it), or None. The section was
+        validated at load (``SensorConfig``), so it converts."""
         if self.sensor is None:
             return None
         from polarimetry.sensor import CAMERA_PRESETS as SENSORS
+        from polarimetry.sensor import CameraModel
 
-        return {**SENSORS[self.sensor.preset].to_dict(), **self.sensor.overrides}
+        camera = {**SENSORS[self.sensor.preset].to_dict(), **self.sensor.overrides}
+        return CameraModel.from_dict(camera).to_dict()
 
     def with_seed(self, seed: int) -> SceneConfig:
         """The same config with another dataset seed (validated again)."""
