@@ -224,12 +224,18 @@ class DiffRenderer:
         self._wrapped = None
 
     # -- Dr.Jit side (wrapped) --------------------------------------------------------------------
-    def _trace_dr(self, R, t, K, K_inv, seeds, hw, spp, edge_crop, edge_p, edge_n):
+    def _trace_dr(self, R_pix, t_pix, R, t, K, K_inv, seeds, hw, spp, edge_crop, edge_R, edge_t, edge_p,
+                  edge_n):  # fmt: skip
         """The ray casts and the attached geometry of a batch of B crops of hw = (H, W) pixels.
 
-        R (B, 3, 3) and t (B, 3) carry the gradient; K, K_inv (B, 3, 3); seeds (B,) of the coverage rays;
-        edge samples: edge_crop (S,) their crop, edge_p (S, 3) object-frame points (mm), edge_n (S, 2)
-        outward image normals.
+        The gradient enters through the pose of each pixel, R_pix (B H W, 9) and t_pix (B H W, 3), and
+        of each edge sample, edge_R (S, 9) and edge_t (S, 3): copies of the crop's pose made by torch,
+        so the sum of a crop's per-pixel gradients is torch's, in a fixed order. (The adjoint of a
+        gather of the crop's pose would be Dr.Jit's atomic scatter-add, which sums in thread order:
+        gradients, and every fine-tuning after them, would differ run to run on > 1 thread.)
+        R (B, 3, 3) and t (B, 3) are the detached poses of the coverage rays; K, K_inv (B, 3, 3); seeds
+        (B,) of the coverage rays; edge samples: edge_crop (S,) their crop, edge_p (S, 3) object-frame
+        points (mm), edge_n (S, 2) outward image normals.
         -> centre hit (B H W,), normals_cam (B H W, 3), coverage (B H W,), edge image points (S, 2),
         edge probe hit (S,)."""
         import drjit as dr
@@ -238,14 +244,17 @@ class DiffRenderer:
         H, W = hw
         B = dr.width(t.array) // 3
 
-        def entries(tensor, crop, ks, n=9):  # entries ks of each element's crop (attached gathers)
+        def entries(tensor, crop, ks, n=9):  # entries ks of each element's crop
             return [dr.gather(mi.Float, tensor.array, crop * n + k) for k in ks]
 
-        def rays(crop, u, v):  # pixel (u, v) of each crop -> object-frame ray: o = -R^T t, d = R^T K^-1 uv1
+        def rows(tensor, n):  # the n entries of each element's own row (one-to-one: a copy in the adjoint)
+            j = dr.arange(mi.UInt32, dr.width(tensor.array) // n)
+            return [dr.gather(mi.Float, tensor.array, j * n + k) for k in range(n)]
+
+        def rays(Rg, tg, crop, u, v):  # pixel (u, v) -> object-frame ray: o = -R^T t, d = R^T K^-1 uv1
             a, b, c, d, e = entries(K_inv, crop, (0, 1, 2, 4, 5))
-            Rg = entries(R, crop, range(9))
-            o = -mi.Vector3f(*_mat_t_vec(Rg, entries(t, crop, range(3), 3)))
-            return Rg, o, mi.Vector3f(*_mat_t_vec(Rg, (a * u + b * v + c, d * v + e, 1.0)))
+            o = -mi.Vector3f(*_mat_t_vec(Rg, tg))
+            return o, mi.Vector3f(*_mat_t_vec(Rg, (a * u + b * v + c, d * v + e, 1.0)))
 
         def pixel_rays(n_per_pixel):  # every pixel of every crop, n_per_pixel rays each
             i = dr.arange(mi.UInt32, B * H * W * n_per_pixel)
@@ -254,7 +263,8 @@ class DiffRenderer:
 
         # pixel centres: the hit triangle, then its intersection again with the pose attached
         _, crop, u, v = pixel_rays(1)
-        Rg, o, d = rays(crop, u, v)
+        Rg = rows(R_pix, 9)
+        o, d = rays(Rg, rows(t_pix, 3), crop, u, v)
         pi = self._scene.ray_intersect_preliminary(mi.Ray3f(dr.detach(o), dr.detach(d)))
         hit = pi.is_valid()
         fi = self._mesh.face_indices(pi.prim_index, hit)
@@ -274,21 +284,23 @@ class DiffRenderer:
         i, crop, u, v = pixel_rays(spp)
         seed = dr.gather(mi.UInt64, mi.UInt64(seeds.array), crop)
         rng = mi.PCG32(dr.width(i), initstate=seed, initseq=mi.UInt64(i))
-        _, o, d = rays(crop, u + rng.next_float32() - 0.5, v + rng.next_float32() - 0.5)
+        o, d = rays(entries(R, crop, range(9)), entries(t, crop, range(3), 3), crop,
+                    u + rng.next_float32() - 0.5, v + rng.next_float32() - 0.5)  # fmt: skip
         coverage = dr.block_sum(as_f(self._scene.ray_test(mi.Ray3f(dr.detach(o), dr.detach(d)))), spp) / spp
 
         # edge samples: x = pi(K (R p + t)) with the pose attached; the probe EDGE_EPS_PX outside x
         # misses where the edge is the visible silhouette, and hits where something nearer or behind
         # covers both sides (the coverage does not change)
         ecrop = mi.UInt32(edge_crop.array)
-        Rg, tg = entries(R, ecrop, range(9)), entries(t, ecrop, range(3), 3)
+        Rg, tg = rows(edge_R, 9), rows(edge_t, 3)
         p = dr.unravel(mi.Vector3f, edge_p.array)
         xc = [r + t_i for r, t_i in zip(_mat_vec(Rg, p), tg, strict=True)]
         fx, sk, cx, fy, cy = entries(K, ecrop, (0, 1, 2, 4, 5))
         iz = dr.rcp(xc[2])
         eu, ev = (fx * xc[0] + sk * xc[1]) * iz + cx, fy * xc[1] * iz + cy
         n = dr.unravel(mi.Vector2f, edge_n.array)
-        _, o, d = rays(ecrop, dr.detach(eu) + EDGE_EPS_PX * n.x, dr.detach(ev) + EDGE_EPS_PX * n.y)
+        o, d = rays(dr.detach(Rg), dr.detach(tg), ecrop, dr.detach(eu) + EDGE_EPS_PX * n.x,
+                    dr.detach(ev) + EDGE_EPS_PX * n.y)  # fmt: skip
         out = (
             as_f(hit),
             mi.TensorXf(dr.ravel(n_cam), shape=(dr.width(n_cam), 3)),
@@ -411,15 +423,23 @@ class DiffRenderer:
                 R.detach(), t.detach(), K, (H, W), spp_g * (H + W), gens
             )
         S = p_obj.shape[1]
+
+        def per(x, n):  # (B, ...) -> (B n, k): each crop's flattened pose, once per pixel / edge sample
+            return x.reshape(B, 1, -1).expand(B, n, -1).reshape(B * n, -1)
+
         centre_hit, normals, coverage, x_edge, probe_hit = self._wrapped(
-            R,
-            t,
+            per(R, H * W),
+            per(t, H * W),
+            R.detach(),
+            t.detach(),
             K,
             K_inv,
             torch.tensor(seeds, dtype=torch.int64, device=dev),
             (H, W),
             spp_i,
             torch.arange(B, device=dev, dtype=torch.int32).repeat_interleave(S),
+            per(R, S),
+            per(t, S),
             p_obj.reshape(-1, 3).contiguous(),
             n_out.reshape(-1, 2).contiguous(),
         )

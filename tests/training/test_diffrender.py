@@ -288,6 +288,32 @@ def test_iterations_2_to_10_compile_no_kernel():
     assert not new and not not_cached, f"new kernels {new}, compiled {not_cached}"
 
 
+def test_gradients_are_the_same_on_every_run_with_several_threads():
+    """With 4 Dr.Jit threads the pose gradient of the mask and physics losses is bit-identical run to
+    run: no reduction over a crop's pixels happens in Dr.Jit, whose atomic scatter-add would sum in
+    thread order (a 40-step fine-tuning on two threads ended 7e-3 apart in the weights)."""
+    v, f = _ellipsoid()
+    r = DiffRenderer(v, f, spp=2)
+    K = torch.as_tensor(np.stack([K_CROP, K_CROP * [[0.9], [1.1], [1]]] * 2))
+    rho = torch.full((4, *HW), 0.1)
+    threads = dr.thread_count()
+    dr.set_thread_count(4)
+    try:
+        grads = []
+        for _ in range(4):
+            x = torch.tensor([0.02, -0.01, 0.03, 0.5, -0.3, 2.0], dtype=torch.float64, requires_grad=True)
+            R, t = zip(*[_rotvec_pose(x * (1 + 0.1 * i), torch.as_tensor(R_BASE), torch.tensor(T0_MM))
+                         for i in range(4)])  # fmt: skip
+            out = r.render(torch.cat(R), torch.cat(t), K, HW, seed=3)
+            (out.mask.mean() + physics_loss(rho, out.normals_cam, K, 1.5, out.interior)).backward()
+            grads.append(x.grad.clone())
+    finally:
+        dr.set_thread_count(threads)
+    assert torch.count_nonzero(grads[0]) == 6
+    for g in grads[1:]:
+        assert torch.equal(g, grads[0]), (g - grads[0]).abs().max()
+
+
 # -- (d) the torch bridge ------------------------------------------------------------------------
 
 
