@@ -110,5 +110,6 @@ def run(args) -> int:
     print(
         f"finetune: {summary['step']} steps (pseudo labels {summary['pseudo_label_s']:.0f} s); run in "
         f"{args.out}, student in {args.out / 'checkpoints' / 'best.pt'}"
+        + (f", its weight average in {summary['average']}" if summary["average"] else "")
     )
     return 0

@@ -478,6 +478,14 @@ class FinetuneConfig(_Section):
         "- the targets are the poses of an exponential moving average of the student with this decay "
         "(lambda_1 still from the teacher's self-consistency).",
     )
+    average_last: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="> 0: also write checkpoints/average.pt, the student's weights averaged uniformly over "
+        "this final fraction of the steps (stochastic weight averaging: at a constant lr the last step's "
+        "weights carry the noise of its last batches); 0: no average. best.pt stays the last step.",
+    )
     best_per_object: bool = Field(
         True,
         description="only the highest-scoring detection of each object per frame (each object appears "

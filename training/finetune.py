@@ -17,8 +17,9 @@
    pose (``DiffRenderer``, one per object, batched over the object's crops) -> the weighted terms of
    ``FinetuneConfig`` -> Adam. Run folder and checkpoints as ``pretrain``'s (``metrics.jsonl``,
    ``tb/``, ``plots/``, ``checkpoints/last.pt``, ``checkpoints/best.pt`` = the last step: there are
-   no labels to choose by); the checkpoint holds the student's config, so ``predict`` reads it as a
-   student.
+   no labels to choose by; ``checkpoints/average.pt`` = the uniform average of the students of the
+   run's final steps, ``average_last``); the checkpoints hold the student's config, so ``predict``
+   reads them as a student.
 """
 
 from __future__ import annotations
@@ -47,7 +48,9 @@ from .predict import ROTATIONS, TRANSLATIONS, PoseSolver, decode_pose, load_mode
 from .runlog import plot_curves, write_metrics
 from .trainer import DistInfo, lr_at, pick_device
 
-__all__ = ["BOX_SEARCH", "Finetuner", "FinetuneError", "load_render_mesh"]
+__all__ = ["AVERAGE", "BOX_SEARCH", "Finetuner", "FinetuneError", "load_render_mesh"]
+
+AVERAGE = "average.pt"  # checkpoints/AVERAGE: the weight average of the final steps (finetune.average_last)
 
 _RENDER_TERMS = ("mask", "normal", "physics", "aolp")  # the terms that need a render
 
@@ -183,6 +186,11 @@ class Finetuner:
         self.ema = None
         if cfg.ema_decay > 0:  # the mean teacher starts as the student it averages
             self.ema = copy.deepcopy(self.student).eval().requires_grad_(False)
+        # the weight average of average.pt (finetune.average_last): steps after `average_from` enter it
+        self.average, self.n_averaged = None, 0
+        self.average_from = cfg.steps - max(1, round(cfg.average_last * cfg.steps))
+        if cfg.average_last > 0:
+            self.average = copy.deepcopy(self.student).eval().requires_grad_(False)
         self.step = 0
         if state is not None:
             try:
@@ -190,6 +198,10 @@ class Finetuner:
                 self.opt.load_state_dict(state["optimizer"])
                 if self.ema is not None:
                     self.ema.load_state_dict(state["ema"])
+                # an average begun for another run length restarts at the next step
+                if self.average is not None and state.get("average_from") == self.average_from:
+                    self.average.load_state_dict(state["average"])
+                    self.n_averaged = int(state["n_averaged"])
             except (RuntimeError, ValueError, KeyError) as e:
                 raise CheckpointError(f"{last}: state does not fit the student ({e})") from e
             self.step = int(state["step"])
@@ -459,14 +471,10 @@ class Finetuner:
         loss.backward()
         self.opt.step()
         if self.ema is not None:
-            with torch.no_grad():
-                for e, s in zip(
-                    self.ema.state_dict().values(), self.student.state_dict().values(), strict=True
-                ):
-                    if e.is_floating_point():
-                        e.mul_(c.ema_decay).add_(s, alpha=1.0 - c.ema_decay)
-                    else:
-                        e.copy_(s)
+            _blend_into(self.ema, self.student, c.ema_decay)
+        if self.average is not None and self.step >= self.average_from:
+            self.n_averaged += 1  # the running mean of the n_averaged students so far
+            _blend_into(self.average, self.student, 1.0 - 1.0 / self.n_averaged)
         self.step += 1
         return {
             "loss": float(loss.detach()),
@@ -485,13 +493,27 @@ class Finetuner:
             "obj_ids": list(self.obj_ids),
             "rng": rng_state(),
             **({"ema": self.ema.state_dict()} if self.ema is not None else {}),
+            **(
+                {
+                    "average": self.average.state_dict(),
+                    "n_averaged": self.n_averaged,
+                    "average_from": self.average_from,
+                }
+                if self.average is not None
+                else {}
+            ),
         }
 
-    def save(self, name: str) -> None:
-        save_checkpoint(self.ckpt_dir / name, self.state_dict())
+    def save(self, name: str, averaged: bool = False) -> None:
+        """Write checkpoints/NAME; ``averaged``: its model is the weight average."""
+        state = self.state_dict()
+        if averaged:
+            state["model"] = self.average.state_dict()
+        save_checkpoint(self.ckpt_dir / name, state)
 
     def fit(self) -> dict:
-        """Run to ``cfg.steps`` (resuming at ``self.step``); returns {step, last}."""
+        """Run to ``cfg.steps`` (resuming at ``self.step``); returns {step, last (the last step's
+        metrics), pseudo_label_s, average (the path of average.pt, or None)}."""
         c = self.cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir.mkdir(exist_ok=True)
@@ -548,12 +570,27 @@ class Finetuner:
                 bar.close()
         self.save("last.pt")
         self.save("best.pt")  # no labels to choose by: the last step
+        average = None
+        if self.average is not None and self.n_averaged > 0:
+            self.save(AVERAGE, averaged=True)
+            average = self.ckpt_dir / AVERAGE
         self.writer.close()
         plot_curves(self.run_dir)
-        return {"step": self.step, "last": last, "pseudo_label_s": t_pl}
+        return {"step": self.step, "last": last, "pseudo_label_s": t_pl, "average": average}
 
     def _log(self, rec: dict, step: int) -> None:
         write_metrics(self.run_dir, self.writer, {"step": step, **rec})
+
+
+@torch.no_grad()
+def _blend_into(dst: torch.nn.Module, src: torch.nn.Module, keep: float) -> None:
+    """dst <- keep * dst + (1 - keep) * src for every floating tensor of the state (parameters and
+    buffers); the others (counters) are copied."""
+    for d, s in zip(dst.state_dict().values(), src.state_dict().values(), strict=True):
+        if d.is_floating_point():
+            d.mul_(keep).add_(s, alpha=1.0 - keep)
+        else:
+            d.copy_(s)
 
 
 def _sample_ids(batch: dict) -> str:

@@ -18,7 +18,7 @@ from training import selfsup
 from training.checkpoint import load_checkpoint
 from training.config import FinetuneConfig, resolve
 from training.data import PoseDataset, build_loader
-from training.finetune import BOX_SEARCH, Finetuner
+from training.finetune import AVERAGE, BOX_SEARCH, Finetuner
 from training.modalities import assemble_inputs
 from training.predict import predict
 from training.trainer import Trainer
@@ -327,3 +327,59 @@ def test_finetune_threads_limit_torch_and_the_renderer(setup, tmp_path):
     finally:
         torch.set_num_threads(before[0])
         dr.set_thread_count(before[1])
+
+
+def test_average_last_is_the_mean_of_the_final_students_and_survives_a_resume(setup, tmp_path):
+    """finetune.average_last: average.pt holds the uniform mean of the students after the run's final
+    steps (recorded here after each real step), best.pt and last.pt the last student; a run interrupted
+    inside the averaged steps and resumed writes the same average.pt as the run without the
+    interruption; average_last = 0 writes none."""
+    captures, dets, teacher, student = setup
+    cfg = FinetuneConfig(steps=4, batch_size=2, average_last=0.5, device="cpu")
+    ft = Finetuner(teacher, student, captures, "train", dets, tmp_path / "a", cfg, progress=False)
+    after: list[dict] = []
+    step = ft.train_step
+
+    def recording(*a, **k):
+        out = step(*a, **k)
+        after.append({n: v.detach().clone() for n, v in ft.student.state_dict().items()})
+        return out
+
+    ft.train_step = recording
+    ft.fit()
+    assert len(after) == 4 and ft.n_averaged == 2
+    average = load_checkpoint(tmp_path / "a" / "checkpoints" / AVERAGE)["model"]
+    moved = 0
+    for name in ("best.pt", "last.pt"):
+        last = load_checkpoint(tmp_path / "a" / "checkpoints" / name)["model"]
+        for n, v in average.items():
+            torch.testing.assert_close(last[n], after[3][n], rtol=0, atol=0)
+            if v.is_floating_point():
+                torch.testing.assert_close(v, (after[2][n] + after[3][n]) / 2)
+                moved += int(not torch.equal(v, last[n]))
+    assert moved > 0  # the mean is not the last student
+
+    # interrupted after step 3 (the first averaged one), then resumed
+    ft = Finetuner(teacher, student, captures, "train", dets, tmp_path / "b", cfg, progress=False)
+    step = ft.train_step
+
+    def interrupted(*a, **k):
+        out = step(*a, **k)
+        if ft.step == 3:
+            raise KeyboardInterrupt
+        return out
+
+    ft.train_step = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        ft.fit()
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["n_averaged"] == 1
+    summary = Finetuner(teacher, student, captures, "train", dets, tmp_path / "b", resume=True,
+                        progress=False).fit()  # fmt: skip
+    assert summary["average"] == tmp_path / "b" / "checkpoints" / AVERAGE
+    resumed = load_checkpoint(summary["average"])["model"]
+    for n, v in average.items():
+        torch.testing.assert_close(resumed[n], v)
+
+    cfg = cfg.model_copy(update={"average_last": 0.0, "steps": 1})
+    Finetuner(teacher, student, captures, "train", dets, tmp_path / "c", cfg, progress=False).fit()
+    assert not (tmp_path / "c" / "checkpoints" / AVERAGE).exists()
