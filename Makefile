@@ -93,6 +93,9 @@ teacher-cpu: setup
 # --sensor-camera DIR/capture": half its synthetic frames through the captures' camera model, as the
 # teacher's and the detector's, the upper bound then starting from that student); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
 # an ablation row); TRANSLATION=site|box: the four predicts of the capture test split (default site);
+# The self-supervised rows are predicted from the fine-tuning's checkpoints/average.pt (its weights
+# averaged over the final half of the steps, finetune.average_last; best.pt, the last step, where
+# FT_FLAGS turns the average off); table3.json's settings name it (selfsup_checkpoint).
 # ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
 # (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
 # TRAIN_BOXES=gt: fine-tune on the capture train split's GT visible boxes (`polar6d detect gt`) instead
@@ -152,8 +155,10 @@ selfsup-cpu: setup
 	    --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
 	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
 	  abl="$$abl $$row"; done; fi; \
+	sck=average.pt; [ -f "$$out/student_selfsup/checkpoints/$$sck" ] || sck=best.pt; \
 	for m in teacher lower selfsup upper $$abl; do \
-	  case $$m in teacher) ck="$$tckpt";; *) ck="$$out/student_$$m/checkpoints/best.pt";; esac; \
+	  case $$m in teacher) ck="$$tckpt";; lower|upper) ck="$$out/student_$$m/checkpoints/best.pt";; \
+	    *) ck="$$out/student_$$m/checkpoints/$$sck";; esac; \
 	  stage "predict $$m" "$$p6d" predict --checkpoint "$$ck" --data "$$out/capture" --split test --gt-boxes \
 	    --translation $(or $(TRANSLATION),site) --source raw --out "$$out/results_$$m.csv" --no-progress; \
 	  "$$p6d" evaluate --data "$$out/capture" --split test --results "$$out/results_$$m.csv" --min-visib 0.1 \
@@ -161,7 +166,8 @@ selfsup-cpu: setup
 	"$$py" -m eval.table3 --teacher "$$out/eval_teacher.json" --lower "$$out/eval_lower.json" \
 	  --selfsup "$$out/eval_selfsup.json" --upper "$$out/eval_upper.json" --out "$$out/table3.json" \
 	  --setting detections_train=$$dset --setting test_boxes=gt --setting source=raw \
-	  --setting finetune_steps=$(FT_STEPS) --setting translation=$(or $(TRANSLATION),site) --setting teacher="$$teacher" \
+	  --setting finetune_steps=$(FT_STEPS) --setting selfsup_checkpoint=$$sck \
+	  --setting translation=$(or $(TRANSLATION),site) --setting teacher="$$teacher" \
 	  $$(for m in $$abl; do echo --ablation "$$m=$$out/eval_$$m.json"; done); \
 	echo "selfsup-cpu: all stages took $$(( $$(date +%s) - t_all )) s; Table 3 in $$out/table3.json"
 

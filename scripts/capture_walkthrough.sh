@@ -44,8 +44,8 @@ polar6d predict --checkpoint "$TEACHER/run/checkpoints/best.pt" --data "$WORK/ca
 # 5. S2P3: fine-tune the synthetic-only student on the unlabelled train captures
 polar6d finetune --teacher "$TEACHER/run/checkpoints/best.pt" --student "$DIR/student_lower/checkpoints/best.pt" --data "$WORK/captures_train" --split train --detections "$WORK/detections_train.json" --source raw --steps "$FT_STEPS" --out "$WORK/student_selfsup"
 
-# 6. the fine-tuned student's poses of the test captures
-polar6d predict --checkpoint "$WORK/student_selfsup/checkpoints/best.pt" --data "$WORK/captures_test" --split test --detections "$WORK/detections_test.json" --source raw --out "$WORK/results_selfsup.csv"
+# 6. the fine-tuned student's poses of the test captures (its weights averaged over the final steps: average.pt)
+polar6d predict --checkpoint "$WORK/student_selfsup/checkpoints/average.pt" --data "$WORK/captures_test" --split test --detections "$WORK/detections_test.json" --source raw --out "$WORK/results_selfsup.csv"
 
 # 7. score both against the rendered ground truth (the captures have none; scene and image ids match)
 polar6d evaluate --data "$DIR/capture" --split test --results "$WORK/results_teacher.csv" --min-visib 0.1 --json "$WORK/eval_teacher.json"
