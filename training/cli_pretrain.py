@@ -203,5 +203,6 @@ def run(args) -> int:
         print(
             f"pretrain: {summary['step']} steps, epoch {summary['epoch']}, best {summary['best']}{took}; "
             f"run in {args.out}"
+            + (f", its weight average in {summary['average']}" if summary["average"] else "")
         )
     return 0

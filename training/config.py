@@ -304,6 +304,15 @@ class TrainConfig(_Section):
         description="start from this checkpoint's weights (same model; optimiser, step and schedule start "
         "afresh), e.g. a student trained further on other data.",
     )
+    average_last: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="> 0: also write checkpoints/average.pt, the weights averaged uniformly over this final "
+        "fraction of the steps (as finetune.average_last, so an upper-bound student and a fine-tuned one "
+        "can be compared alike); 0: none. best.pt is chosen as without it; the head refit does not "
+        "touch average.pt.",
+    )
     head_refit_steps: int = Field(
         0,
         ge=0,

@@ -47,10 +47,9 @@ from .modalities import assemble_inputs
 from .predict import ROTATIONS, TRANSLATIONS, PoseSolver, decode_pose, load_model, roi_maps
 from .runlog import plot_curves, write_metrics
 from .trainer import DistInfo, lr_at, pick_device
+from .weight_average import AVERAGE, WeightAverage, blend_into
 
 __all__ = ["AVERAGE", "BOX_SEARCH", "Finetuner", "FinetuneError", "load_render_mesh"]
-
-AVERAGE = "average.pt"  # checkpoints/AVERAGE: the weight average of the final steps (finetune.average_last)
 
 _RENDER_TERMS = ("mask", "normal", "physics", "aolp")  # the terms that need a render
 
@@ -186,11 +185,10 @@ class Finetuner:
         self.ema = None
         if cfg.ema_decay > 0:  # the mean teacher starts as the student it averages
             self.ema = copy.deepcopy(self.student).eval().requires_grad_(False)
-        # the weight average of average.pt (finetune.average_last): steps after `average_from` enter it
-        self.average, self.n_averaged = None, 0
-        self.average_from = cfg.steps - max(1, round(cfg.average_last * cfg.steps))
-        if cfg.average_last > 0:
-            self.average = copy.deepcopy(self.student).eval().requires_grad_(False)
+        # the weight average of average.pt (finetune.average_last)
+        self.average = (
+            WeightAverage(self.student, cfg.steps, cfg.average_last) if cfg.average_last > 0 else None
+        )
         self.step = 0
         if state is not None:
             try:
@@ -198,10 +196,8 @@ class Finetuner:
                 self.opt.load_state_dict(state["optimizer"])
                 if self.ema is not None:
                     self.ema.load_state_dict(state["ema"])
-                # an average begun for another run length restarts at the next step
-                if self.average is not None and state.get("average_from") == self.average_from:
-                    self.average.load_state_dict(state["average"])
-                    self.n_averaged = int(state["n_averaged"])
+                if self.average is not None:
+                    self.average.load_state_dict(state)
             except (RuntimeError, ValueError, KeyError) as e:
                 raise CheckpointError(f"{last}: state does not fit the student ({e})") from e
             self.step = int(state["step"])
@@ -471,10 +467,9 @@ class Finetuner:
         loss.backward()
         self.opt.step()
         if self.ema is not None:
-            _blend_into(self.ema, self.student, c.ema_decay)
-        if self.average is not None and self.step >= self.average_from:
-            self.n_averaged += 1  # the running mean of the n_averaged students so far
-            _blend_into(self.average, self.student, 1.0 - 1.0 / self.n_averaged)
+            blend_into(self.ema, self.student, c.ema_decay)
+        if self.average is not None:
+            self.average.update(self.student, self.step)
         self.step += 1
         return {
             "loss": float(loss.detach()),
@@ -493,22 +488,14 @@ class Finetuner:
             "obj_ids": list(self.obj_ids),
             "rng": rng_state(),
             **({"ema": self.ema.state_dict()} if self.ema is not None else {}),
-            **(
-                {
-                    "average": self.average.state_dict(),
-                    "n_averaged": self.n_averaged,
-                    "average_from": self.average_from,
-                }
-                if self.average is not None
-                else {}
-            ),
+            **(self.average.state_dict() if self.average is not None else {}),
         }
 
     def save(self, name: str, averaged: bool = False) -> None:
         """Write checkpoints/NAME; ``averaged``: its model is the weight average."""
         state = self.state_dict()
         if averaged:
-            state["model"] = self.average.state_dict()
+            state["model"] = self.average.module.state_dict()
         save_checkpoint(self.ckpt_dir / name, state)
 
     def fit(self) -> dict:
@@ -571,7 +558,7 @@ class Finetuner:
         self.save("last.pt")
         self.save("best.pt")  # no labels to choose by: the last step
         average = None
-        if self.average is not None and self.n_averaged > 0:
+        if self.average is not None and self.average.n > 0:
             self.save(AVERAGE, averaged=True)
             average = self.ckpt_dir / AVERAGE
         self.writer.close()
@@ -580,17 +567,6 @@ class Finetuner:
 
     def _log(self, rec: dict, step: int) -> None:
         write_metrics(self.run_dir, self.writer, {"step": step, **rec})
-
-
-@torch.no_grad()
-def _blend_into(dst: torch.nn.Module, src: torch.nn.Module, keep: float) -> None:
-    """dst <- keep * dst + (1 - keep) * src for every floating tensor of the state (parameters and
-    buffers); the others (counters) are copied."""
-    for d, s in zip(dst.state_dict().values(), src.state_dict().values(), strict=True):
-        if d.is_floating_point():
-            d.mul_(keep).add_(s, alpha=1.0 - keep)
-        else:
-            d.copy_(s)
 
 
 def _sample_ids(batch: dict) -> str:

@@ -13,7 +13,9 @@ as an uninterrupted one.
 
 Run directory: ``config.json`` (resolved), ``metrics.jsonl`` (one line per logged step),
 ``tb/`` (TensorBoard), ``checkpoints/last.pt`` and ``checkpoints/best.pt`` (and, with
-``train.head_refit_steps``, ``checkpoints/refit.pt`` with its caches ``refit_maps.pt`` / ``refit_last.pt``).
+``train.head_refit_steps``, ``checkpoints/refit.pt`` with its caches ``refit_maps.pt`` / ``refit_last.pt``;
+with ``train.average_last``, ``checkpoints/average.pt``: the weights averaged over the final steps,
+``training.weight_average``).
 
 ``best.pt``: with a ``val`` split, the highest validation ADD(-S) recall (ties broken by the lower mean
 ADD(-S) error); without one, the lowest training loss averaged over the last ``loss_window`` steps.
@@ -67,6 +69,7 @@ from .models.heads import batch_box_features
 from .predict import check_site_statistics, decode_pose, pose_errors
 from .runlog import plot_curves, write_metrics
 from .sensor_aug import camera_model
+from .weight_average import AVERAGE, WeightAverage
 
 # best.pt without a val split: the training loss averaged over this many last steps
 LOSS_WINDOW = 50
@@ -222,6 +225,9 @@ class Trainer:
         self.loss_window = LOSS_WINDOW
         self.recent_losses: list[float] = []  # the last loss_window training losses (best.pt without val)
         self.validated_step: int | None = None  # the step best.pt's criterion last ran at (saved)
+        self.average = None  # train.average_last: checkpoints/average.pt
+        if t.average_last > 0:
+            self.average = WeightAverage(self.model, self.total_steps, t.average_last)
         if self.resume_state is not None:
             self._load_state(self.resume_state)
         self.net = self.model
@@ -248,6 +254,7 @@ class Trainer:
             "validated_step": self.validated_step,
             "obj_ids": list(self.obj_ids),
             "rng": rng_state(),
+            **(self.average.state_dict() if self.average is not None else {}),
         }
 
     def _load_state(self, s: dict) -> None:
@@ -263,6 +270,8 @@ class Trainer:
         self.best = s.get("best")
         self.recent_losses = [float(x) for x in s.get("recent_losses", [])]
         self.validated_step = s.get("validated_step")
+        if self.average is not None:
+            self.average.load_state_dict(s)
         set_rng_state(s["rng"])
 
     def _init_from(self, path: Path) -> None:
@@ -331,13 +340,16 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
         self.scaler.step(self.opt)
         self.scaler.update()
+        if self.average is not None:
+            self.average.update(self.model, self.step)
         self.step += 1
         rec = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in means.items()}}
         self.recent_losses = (self.recent_losses + [rec["loss"]])[-self.loss_window :]
         return {**rec, **norms}
 
     def fit(self) -> dict:
-        """Train until total_steps (or stop_after); returns a summary {step, epoch, best, last_loss}."""
+        """Train until total_steps (or stop_after); returns a summary {step, epoch, best, last (the last
+        step's metrics), refit, average (the path of average.pt, or None)}."""
         t = self.cfg.train
         if self.dist.main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -412,6 +424,11 @@ class Trainer:
             # finished run does not pick anew
             self._validate_and_keep_best()
         self.save("last.pt")
+        average = None
+        if finished and self.average is not None and self.average.n > 0:
+            average = self.ckpt_dir / AVERAGE
+            if self.dist.main:
+                save_checkpoint(average, self.state_dict() | {"model": self.average.module.state_dict()})
         refit = None
         if t.head_refit_steps and finished and not self._stopped():
             refit = self._refit_head()
@@ -419,7 +436,10 @@ class Trainer:
             self.writer.close()
         if self.dist.main:
             plot_curves(self.run_dir)
-        return {"step": self.step, "epoch": self.epoch, "best": self.best, "last": last, "refit": refit}
+        return {
+            "step": self.step, "epoch": self.epoch, "best": self.best, "last": last, "refit": refit,
+            "average": average,
+        }  # fmt: skip
 
     def _cache_inputs(self, draws: int) -> CachedDraws:
         """``train.cache_draws``: the assembled inputs of ``draws`` epochs of the training split

@@ -347,7 +347,7 @@ def test_average_last_is_the_mean_of_the_final_students_and_survives_a_resume(se
 
     ft.train_step = recording
     ft.fit()
-    assert len(after) == 4 and ft.n_averaged == 2
+    assert len(after) == 4 and ft.average.n == 2
     average = load_checkpoint(tmp_path / "a" / "checkpoints" / AVERAGE)["model"]
     moved = 0
     for name in ("best.pt", "last.pt"):

@@ -10,7 +10,9 @@ from polar6d.cli import main as cli_main
 from training.checkpoint import CheckpointError, load_checkpoint
 from training.config import FinetuneConfig, resolve
 from training.modalities import assemble_inputs
+from training.predict import load_model
 from training.trainer import Trainer, lr_at
+from training.weight_average import AVERAGE
 
 from .fixtures import make_tiny_dataset
 
@@ -280,3 +282,46 @@ def test_rerunning_a_finished_run_keeps_its_best_checkpoint(data, tmp_path):
     again.progress = False
     again.fit()
     assert again.step == 5 and (ckpts / "best.pt").read_bytes() == best
+
+
+def test_average_last_is_the_mean_of_the_final_steps_and_survives_a_resume(data, tmp_path):
+    """train.average_last: checkpoints/average.pt holds the uniform mean of the models after the
+    final steps (recorded here after each real step) and loads as a model; last.pt stays the last
+    step; a run interrupted inside the averaged steps and resumed writes the same average;
+    average_last = 0 writes none."""
+    cfg = _cfg(**{"train.max_steps": 6, "train.average_last": 0.5})
+    tr = Trainer(cfg, data, tmp_path / "a", progress=False)
+    after: list[dict] = []
+    step = tr.train_step
+
+    def recording(*a, **k):
+        out = step(*a, **k)
+        after.append({n: v.detach().clone() for n, v in tr.model.state_dict().items()})
+        return out
+
+    tr.train_step = recording
+    summary = tr.fit()
+    assert len(after) == 6 and tr.average.n == 3
+    assert summary["average"] == tmp_path / "a" / "checkpoints" / AVERAGE
+    average = load_checkpoint(summary["average"])["model"]
+    last = load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")["model"]
+    moved = 0
+    for n, v in average.items():
+        torch.testing.assert_close(last[n], after[5][n], rtol=0, atol=0)
+        if v.is_floating_point():
+            torch.testing.assert_close(v, (after[3][n] + after[4][n] + after[5][n]) / 3)
+            moved += int(not torch.equal(v, last[n]))
+    assert moved > 0  # the mean is not the last step
+    model = load_model(summary["average"], torch.device("cpu"))[0]
+    torch.testing.assert_close(_params(model), torch.cat([v.flatten() for v in average.values()
+                                                          if v.is_floating_point()]))  # fmt: skip
+
+    Trainer(cfg, data, tmp_path / "b", stop_after=4, progress=False).fit()  # one averaged step in
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["n_averaged"] == 1
+    assert not (tmp_path / "b" / "checkpoints" / AVERAGE).exists()  # unfinished: no average yet
+    resumed = Trainer(cfg, data, tmp_path / "b", resume=True, progress=False).fit()
+    for n, v in load_checkpoint(resumed["average"])["model"].items():
+        torch.testing.assert_close(v, average[n], rtol=0, atol=1e-6)
+
+    summary = Trainer(_cfg(**{"train.max_steps": 2}), data, tmp_path / "c", progress=False).fit()
+    assert summary["average"] is None and not (tmp_path / "c" / "checkpoints" / AVERAGE).exists()
