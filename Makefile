@@ -93,9 +93,11 @@ teacher-cpu: setup
 # --sensor-camera DIR/capture": half its synthetic frames through the captures' camera model, as the
 # teacher's and the detector's, the upper bound then starting from that student); FT_FLAGS: extra flags of finetune (e.g. FT_FLAGS="--set finetune.w_physics=0" for
 # an ablation row); TRANSLATION=site|box: the four predicts of the capture test split (default site);
-# The self-supervised rows are predicted from the fine-tuning's checkpoints/average.pt (its weights
-# averaged over the final half of the steps, finetune.average_last; best.pt, the last step, where
-# FT_FLAGS turns the average off); table3.json's settings name it (selfsup_checkpoint).
+# AVERAGE_LAST: the final fraction of the self-supervised and ablation runs whose weights are averaged
+# into their checkpoints/average.pt (finetune.average_last, default 0.5), which their rows are predicted
+# from (0: from best.pt, the last step). The upper bound (a cosine schedule to lr 0) is predicted from
+# its best.pt (docs/selfsup.md, "How firm the upper bound is"); table3.json's settings name both
+# checkpoints (selfsup_checkpoint, upper_checkpoint).
 # ABLATIONS=1: also fine-tune without L_physics, without lambda_1 weighting and without the mask term
 # (ABLATION_ROWS, row:setting) and add their rows to table3.json (about 3 x the self-supervised stage).
 # TRAIN_BOXES=gt: fine-tune on the capture train split's GT visible boxes (`polar6d detect gt`) instead
@@ -109,6 +111,7 @@ CAPTURE_CONFIG ?= scenes/capture_like_cpu.yaml
 STUDENT_FLAGS  ?=
 LOWER_FLAGS    ?= --sensor 0.5 --sensor-camera $$out/capture
 FT_FLAGS       ?=
+AVERAGE_LAST   ?= 0.5
 ABLATIONS      ?= 0
 TRAIN_BOXES    ?= detect
 ABLATION_ROWS  ?= no_physics:finetune.w_physics=0 no_lambda:finetune.lambda_weighting=false no_mask:finetune.w_mask=0
@@ -146,19 +149,20 @@ selfsup-cpu: setup
 	  --seed $(SEED) $(STUDENT_FLAGS) $(LOWER_FLAGS) $$(resume "$$out/student_lower"); \
 	stage selfsup "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
 	  --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
-	  --steps $(FT_STEPS) $(FT_FLAGS) --out "$$out/student_selfsup" $$(resume "$$out/student_selfsup"); \
+	  --steps $(FT_STEPS) --set finetune.average_last=$(AVERAGE_LAST) $(FT_FLAGS) --out "$$out/student_selfsup" $$(resume "$$out/student_selfsup"); \
 	stage upper "$$p6d" pretrain --preset student-cpu --data "$$out/capture" --source raw \
 	  --init "$$out/student_lower/checkpoints/best.pt" $(STUDENT_FLAGS) --max-steps $(FT_STEPS) --seed $(SEED) \
 	  --out "$$out/student_upper" $$(resume "$$out/student_upper"); \
 	abl=; if [ "$(ABLATIONS)" = 1 ]; then for a in $(ABLATION_ROWS); do row=$${a%%:*}; \
 	  stage "ablation $$row" "$$p6d" finetune --teacher "$$tckpt" --student "$$out/student_lower/checkpoints/best.pt" \
 	    --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
-	    --steps $(FT_STEPS) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
+	    --steps $(FT_STEPS) --set finetune.average_last=$(AVERAGE_LAST) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
 	  abl="$$abl $$row"; done; fi; \
-	sck=average.pt; [ -f "$$out/student_selfsup/checkpoints/$$sck" ] || sck=best.pt; \
+	pick() { [ "$(AVERAGE_LAST)" != 0 ] && [ -f "$$out/student_$$1/checkpoints/average.pt" ] && echo average.pt || echo best.pt; }; \
+	sck=$$(pick selfsup); \
 	for m in teacher lower selfsup upper $$abl; do \
 	  case $$m in teacher) ck="$$tckpt";; lower|upper) ck="$$out/student_$$m/checkpoints/best.pt";; \
-	    *) ck="$$out/student_$$m/checkpoints/$$sck";; esac; \
+	    *) ck="$$out/student_$$m/checkpoints/$$(pick $$m)";; esac; \
 	  stage "predict $$m" "$$p6d" predict --checkpoint "$$ck" --data "$$out/capture" --split test --gt-boxes \
 	    --translation $(or $(TRANSLATION),site) --source raw --out "$$out/results_$$m.csv" --no-progress; \
 	  "$$p6d" evaluate --data "$$out/capture" --split test --results "$$out/results_$$m.csv" --min-visib 0.1 \
@@ -166,7 +170,7 @@ selfsup-cpu: setup
 	"$$py" -m eval.table3 --teacher "$$out/eval_teacher.json" --lower "$$out/eval_lower.json" \
 	  --selfsup "$$out/eval_selfsup.json" --upper "$$out/eval_upper.json" --out "$$out/table3.json" \
 	  --setting detections_train=$$dset --setting test_boxes=gt --setting source=raw \
-	  --setting finetune_steps=$(FT_STEPS) --setting selfsup_checkpoint=$$sck \
+	  --setting finetune_steps=$(FT_STEPS) --setting selfsup_checkpoint=$$sck --setting upper_checkpoint=best.pt \
 	  --setting translation=$(or $(TRANSLATION),site) --setting teacher="$$teacher" \
 	  $$(for m in $$abl; do echo --ablation "$$m=$$out/eval_$$m.json"; done); \
 	echo "selfsup-cpu: all stages took $$(( $$(date +%s) - t_all )) s; Table 3 in $$out/table3.json"
