@@ -254,3 +254,18 @@ def gt_detections(root: str | Path, split: str = "train", score: float = 1.0) ->
                     det = {"scene_id": sid, "image_id": im, "category_id": gts[im][k]["obj_id"]}
                     out.append({**det, "bbox": g["bbox_visib"], "score": score})
     return out
+
+
+def record_states_after_each_step(loop, model) -> list[dict]:
+    """Wrap ``loop.train_step`` (a ``Trainer`` or ``Finetuner``) so that after each real step a copy
+    of ``model``'s state is appended to the returned list."""
+    after: list[dict] = []
+    step = loop.train_step
+
+    def recording(*a, **k):
+        out = step(*a, **k)
+        after.append({n: v.detach().clone() for n, v in model.state_dict().items()})
+        return out
+
+    loop.train_step = recording
+    return after

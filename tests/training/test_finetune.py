@@ -23,7 +23,7 @@ from training.modalities import assemble_inputs
 from training.predict import predict
 from training.trainer import Trainer
 
-from .fixtures import gt_detections, make_tiny_dataset
+from .fixtures import gt_detections, make_tiny_dataset, record_states_after_each_step
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -337,15 +337,7 @@ def test_average_last_is_the_mean_of_the_final_students_and_survives_a_resume(se
     captures, dets, teacher, student = setup
     cfg = FinetuneConfig(steps=4, batch_size=2, average_last=0.5, device="cpu")
     ft = Finetuner(teacher, student, captures, "train", dets, tmp_path / "a", cfg, progress=False)
-    after: list[dict] = []
-    step = ft.train_step
-
-    def recording(*a, **k):
-        out = step(*a, **k)
-        after.append({n: v.detach().clone() for n, v in ft.student.state_dict().items()})
-        return out
-
-    ft.train_step = recording
+    after = record_states_after_each_step(ft, ft.student)
     ft.fit()
     assert len(after) == 4 and ft.average.n == 2
     average = load_checkpoint(tmp_path / "a" / "checkpoints" / AVERAGE)["model"]

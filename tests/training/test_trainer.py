@@ -14,7 +14,7 @@ from training.predict import load_model
 from training.trainer import Trainer, lr_at
 from training.weight_average import AVERAGE
 
-from .fixtures import make_tiny_dataset
+from .fixtures import make_tiny_dataset, record_states_after_each_step
 
 
 @pytest.fixture(scope="module")
@@ -291,15 +291,7 @@ def test_average_last_is_the_mean_of_the_final_steps_and_survives_a_resume(data,
     average_last = 0 writes none."""
     cfg = _cfg(**{"train.max_steps": 6, "train.average_last": 0.5})
     tr = Trainer(cfg, data, tmp_path / "a", progress=False)
-    after: list[dict] = []
-    step = tr.train_step
-
-    def recording(*a, **k):
-        out = step(*a, **k)
-        after.append({n: v.detach().clone() for n, v in tr.model.state_dict().items()})
-        return out
-
-    tr.train_step = recording
+    after = record_states_after_each_step(tr, tr.model)
     summary = tr.fit()
     assert len(after) == 6 and tr.average.n == 3
     assert summary["average"] == tmp_path / "a" / "checkpoints" / AVERAGE
