@@ -309,9 +309,9 @@ class TrainConfig(_Section):
         ge=0,
         le=1,
         description="> 0: also write checkpoints/average.pt, the weights averaged uniformly over this final "
-        "fraction of the steps (as finetune.average_last, so an upper-bound student and a fine-tuned one "
-        "can be compared alike); 0: none. best.pt is chosen as without it; the head refit does not "
-        "touch average.pt.",
+        "fraction of the steps (as finetune.average_last; it suits a constant lr, optim.final_lr_ratio=1: "
+        "a cosine to 0 already ends on quiet steps); 0: none. best.pt is chosen as without it; the head "
+        "refit does not touch average.pt.",
     )
     head_refit_steps: int = Field(
         0,

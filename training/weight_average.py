@@ -2,11 +2,12 @@
 
 ``WeightAverage`` is stochastic weight averaging (Izmailov et al. 2018) at the run's own learning
 rate: the running mean of the model after each of the last ``round(fraction * total_steps)`` (at
-least one) optimiser steps. At a constant (or slowly decaying) lr the last step's weights carry the
-noise of its last batches; their mean does not. ``pretrain`` (``train.average_last``) and
-``finetune`` (``finetune.average_last``) both write it as ``checkpoints/average.pt``, so the students
-of Table 3 that are compared can get the same treatment. ``blend_into`` is the exponential moving
-average step (the mean teacher of ``finetune.ema_decay``) and the running mean's update.
+least one) optimiser steps. At a constant lr the last step's weights carry the noise of its last
+batches; their mean does not (a schedule that decays to 0 already ends on quiet steps, and the mean
+then mixes in its noisier middle). ``finetune`` (``finetune.average_last``) and ``pretrain``
+(``train.average_last``) both write it as ``checkpoints/average.pt``. ``blend_into`` is the
+exponential moving average step (the mean teacher of ``finetune.ema_decay``) and the running mean's
+update.
 """
 
 from __future__ import annotations
