@@ -491,12 +491,8 @@ class Finetuner:
             **(self.average.state_dict() if self.average is not None else {}),
         }
 
-    def save(self, name: str, averaged: bool = False) -> None:
-        """Write checkpoints/NAME; ``averaged``: its model is the weight average."""
-        state = self.state_dict()
-        if averaged:
-            state["model"] = self.average.module.state_dict()
-        save_checkpoint(self.ckpt_dir / name, state)
+    def save(self, name: str) -> None:
+        save_checkpoint(self.ckpt_dir / name, self.state_dict())
 
     def fit(self) -> dict:
         """Run to ``cfg.steps`` (resuming at ``self.step``); returns {step, last (the last step's
@@ -559,8 +555,8 @@ class Finetuner:
         self.save("best.pt")  # no labels to choose by: the last step
         average = None
         if self.average is not None and self.average.n > 0:
-            self.save(AVERAGE, averaged=True)
             average = self.ckpt_dir / AVERAGE
+            save_checkpoint(average, self.average.applied_to(self.state_dict()))
         self.writer.close()
         plot_curves(self.run_dir)
         return {"step": self.step, "last": last, "pseudo_label_s": t_pl, "average": average}

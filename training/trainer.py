@@ -428,7 +428,7 @@ class Trainer:
         if finished and self.average is not None and self.average.n > 0:
             average = self.ckpt_dir / AVERAGE
             if self.dist.main:
-                save_checkpoint(average, self.state_dict() | {"model": self.average.module.state_dict()})
+                save_checkpoint(average, self.average.applied_to(self.state_dict()))
         refit = None
         if t.head_refit_steps and finished and not self._stopped():
             refit = self._refit_head()

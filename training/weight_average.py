@@ -52,6 +52,10 @@ class WeightAverage:
             self.n += 1  # the running mean of the n students so far
             blend_into(self.module, model, 1.0 - 1.0 / self.n)
 
+    def applied_to(self, state: dict) -> dict:
+        """A run's checkpoint ``state`` with the average as its model: what ``average.pt`` holds."""
+        return state | {"model": self.module.state_dict()}
+
     def state_dict(self) -> dict:
         return {"average": self.module.state_dict(), "n_averaged": self.n, "average_from": self.start}
 
