@@ -11,14 +11,26 @@ teacher's mask in fine-tuning), with signal; the measured DoLP comes from ``--so
 mosaics, as captures give it).
 
     python benchmarks/physics_direction.py DATA [--split test] [--source raw] [--roi 64]
-        [--pixels own|gt|visible|common] [--erode N] [--miss-penalty rho|X] [--term dolp|aolp]
-        [--max-instances N] [--json OUT]
+        [--pixels own|keep|gt|visible|common] [--erode N] [--miss-penalty rho|X] [--term dolp|aolp]
+        [--dolp measured|model|shuffled|zenith-mean|debiased] [--max-instances N] [--json OUT]
 
-``--pixels`` separates what decides the comparison: ``own`` is the specified loss; ``common`` keeps
-only pixels every pose's render covers, so the normals alone decide; ``visible`` uses one fixed set
-for all poses and charges pixels a pose's render misses (a coverage term, not physics). ``--term aolp``
-scores the optional AoLP term (``training.selfsup.physics_aolp``: the DoLP-weighted pi-periodic
-distance to the nearer of the diffuse and specular AoLP) on the same pixels instead of L_physics.
+``--pixels`` separates what decides the comparison: ``own`` is the specified loss; ``keep`` is the
+pose's rendered interior wherever no other instance of the frame is in front (the background inside
+the render counts too); ``common`` keeps only pixels every pose's render covers, so the normals alone
+decide; ``visible`` uses one fixed set for all poses and charges pixels a pose's render misses (a
+coverage term, not physics). ``--term aolp`` scores the optional AoLP term
+(``training.selfsup.physics_aolp``: the DoLP-weighted pi-periodic distance to the nearer of the
+diffuse and specular AoLP) on the same pixels instead of L_physics.
+
+``--dolp`` separates what in the measured DoLP misleads the loss, by replacing it on the object's
+pixels (the GT pose's rendered interior inside the visible mask; ``replace_dolp``): ``model``, the
+diffuse model rho_d of the GT pose's normals (no noise, no deviation from the model: the check that
+the comparison itself works); ``shuffled``, rho_d plus the instance's measured residuals rho - rho_d
+permuted over its pixels (noise of the measured size, no systematic or spatial structure);
+``zenith-mean``, the object's mean measured DoLP at the pixel's zenith angle (6 deg bins over all its
+instances: the model's systematic deviation alone, no noise); ``debiased``, rho_d plus the measured
+DoLP minus that mean (the measured residuals with their spatial structure, the systematic deviation
+removed).
 """
 
 from __future__ import annotations
@@ -33,11 +45,20 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from polarimetry.frames import angles_from_normal, frames_for
+from training.crops import warp_nearest
 from training.data import PoseDataset, build_loader
 from training.diffrender import DiffRenderer
 from training.finetune import load_render_mesh
 from training.modalities import assemble_inputs
-from training.selfsup import measured_aolp, measured_dolp, physics_aolp, physics_dop, physics_dop_error
+from training.selfsup import (
+    measured_aolp,
+    measured_dolp,
+    physics_aolp,
+    physics_dop,
+    physics_dop_error,
+    predicted_polarisation,
+)
 
 KINDS = ("rot5deg", "trans10mm")
 
@@ -64,11 +85,151 @@ def perturbations(R: np.ndarray, sym_axis_obj: np.ndarray | None, rng: np.random
     return out
 
 
+DOLP_KINDS = ("measured", "model", "shuffled", "zenith-mean", "debiased")
+ZENITH_BIN_DEG = 6.0
+
+
+def zenith_bins(normals_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Zenith angle of each pixel's normal to its ray, in ``ZENITH_BIN_DEG`` bins (docs/conventions.md:
+    theta = arccos(-n . d)). Shape: normals_cam (H, W, 3), K (3, 3) -> (H, W) int64 in [0, 90 / bin)."""
+    H, W = normals_cam.shape[:2]
+    cos_t, _, _ = angles_from_normal(normals_cam, frames_for(K, H, W, normals_cam.dtype, normals_cam.device))
+    theta = torch.rad2deg(torch.arccos(cos_t.clamp(-1.0, 1.0)))
+    return (theta / ZENITH_BIN_DEG).long().clamp(0, int(90 / ZENITH_BIN_DEG) - 1)
+
+
+def replace_dolp(
+    kind: str,
+    rho: torch.Tensor,
+    rho_d: torch.Tensor,
+    inside: torch.Tensor,
+    zbin: torch.Tensor,
+    zenith_mean: torch.Tensor,
+    gen: torch.Generator,
+) -> torch.Tensor:
+    """The measured DoLP with its object pixels replaced as ``--dolp kind`` says (module docstring);
+    pixels outside ``inside`` keep the measured value.
+
+    Shape: rho, rho_d (the GT pose's diffuse model), zbin (H, W), inside (H, W) bool, zenith_mean (Z,)
+    (the object's mean measured DoLP per zenith bin) -> (H, W).
+    """
+    if kind == "measured":
+        return rho
+    if kind == "model":
+        new = rho_d
+    elif kind == "shuffled":
+        resid = (rho - rho_d)[inside]
+        new = rho_d.clone()
+        new[inside] = rho_d[inside] + resid[torch.randperm(len(resid), generator=gen)]
+    elif kind == "zenith-mean":
+        new = zenith_mean[zbin]
+    elif kind == "debiased":
+        new = rho_d + rho - zenith_mean[zbin]
+    else:
+        raise ValueError(f"--dolp: expected one of {DOLP_KINDS}, got {kind!r}")
+    return torch.where(inside, new.to(rho.dtype), rho)
+
+
+def _other_instances(ds, b: dict, i: int, res: int) -> torch.Tensor:
+    """Pixels of crop i that another GT instance of its frame covers (their visible masks), the
+    stand-in for the other detections' teacher masks that ``finetune`` pastes. -> (res, res) bool."""
+    sid, iid, gid = int(b["scene_id"][i]), int(b["im_id"][i]), int(b["gt_id"][i])
+    center, size = b["roi_center_px"][i].double().numpy(), float(b["roi_size_px"][i])
+    m = np.zeros((res, res), bool)
+    for j in range(len(ds.reader.gt(ds.split, sid, iid))):
+        if j != gid:
+            m |= warp_nearest(ds.reader.mask_visib(ds.split, sid, iid, j), center, size, res) > 0
+    return torch.from_numpy(m)
+
+
 def _term(term: str, phi, rho, normals_cam, K, eta, use) -> torch.Tensor:
     """Per pose: L_physics (``dolp``) or the AoLP term (``aolp``) over ``use``. Shape: -> (n,)."""
     if term == "aolp":
         return physics_aolp(phi, rho, normals_cam, K, eta, use)
     return physics_dop(rho, normals_cam, K, eta, use)
+
+
+def _instances(a, ds, renderers, infos, rng):
+    """Per test instance: the GT pose and its 4 perturbations rendered, and the crop's measurements.
+
+    Yields dicts: oid, kinds (4,), out (``CropRender`` of the 5 poses), K (5, 3, 3), eta, rho, phi,
+    valid (the visible mask with signal), region (the pixels ``--pixels`` lets a pose use), all (R, R).
+    """
+    done = 0
+    for raw in build_loader(ds, 8, shuffle=False, seed=0, epoch=0):
+        if a.max_instances and done >= a.max_instances:
+            return
+        done += len(raw["obj_id"])
+        b = assemble_inputs(raw, "polrgb+phyn", "cpu", with_priors=False)
+        for i in range(len(b["obj_id"])):
+            oid = int(b["obj_id"][i])
+            R = b["R_cam_obj"][i].double().numpy()
+            t = b["t_cam_obj_m"][i].double().numpy()
+            cont = infos[oid].get("symmetries_continuous") or []
+            sym_axis = np.asarray(cont[0]["axis"], float) if cont else None
+            poses = [("gt", R, np.zeros(3)), *perturbations(R, sym_axis, rng)]
+            Rs = torch.tensor(np.stack([p[1] for p in poses]), dtype=torch.float32)
+            ts = torch.tensor(np.stack([t + p[2] for p in poses]) * 1e3, dtype=torch.float32)
+            K = b["K_crop"][i : i + 1].expand(len(poses), 3, 3)
+            out = renderers[oid].render(Rs, ts, K, (a.roi, a.roi), seed=0)
+            visible = F.interpolate(b["mask_visib"][i : i + 1], size=(a.roi, a.roi), mode="nearest")[0, 0] > 0
+            signal = b["valid_in"][i, 0] > 0
+            valid = visible & signal
+            if a.erode:  # keep pixels whose (2 erode + 1)^2 neighbourhood is all valid
+                k = 2 * a.erode + 1
+                valid = F.max_pool2d((~valid).float()[None, None], k, stride=1, padding=a.erode)[0, 0] == 0
+            region = ~_other_instances(ds, b, i, a.roi) & signal if a.pixels == "keep" else valid
+            yield {
+                "oid": oid,
+                "kinds": [p[0] for p in poses[1:]],
+                "out": out,
+                "K": K,
+                "eta": float(b["prior_eta"][i]),
+                "rho": measured_dolp(b["stokes"][i : i + 1], a.smooth)[0],
+                "phi": measured_aolp(b["aolp"][i : i + 1])[0],  # what finetune reads
+                "valid": valid,
+                "region": region,
+            }
+
+
+def _object_pixels(rec: dict):
+    """The GT pose's rho_d, its object pixels (rendered interior, visible, model-valid) and zenith
+    bins. -> 3 x (R, R)."""
+    out = rec["out"]
+    pred, ok = predicted_polarisation(out.normals_cam[:1], rec["K"][:1], rec["eta"])
+    inside = out.interior[0] & rec["valid"] & ok[0]
+    return pred.rho_d[0], inside, zenith_bins(out.normals_cam[0], rec["K"][0])
+
+
+def _zenith_means(recs: list[dict]) -> dict[int, torch.Tensor]:
+    """Each object's mean measured DoLP per zenith bin over its instances' object pixels. -> {oid: (Z,)}."""
+    Z = int(90 / ZENITH_BIN_DEG)
+    sums: dict[int, torch.Tensor] = {}
+    for r in recs:
+        _, inside, zb = _object_pixels(r)
+        acc = sums.setdefault(r["oid"], torch.zeros(2, Z, dtype=torch.float64))
+        acc[0].index_add_(0, zb[inside], r["rho"][inside].double())
+        acc[1].index_add_(0, zb[inside], torch.ones(int(inside.sum()), dtype=torch.float64))
+    return {o: (acc[0] / acc[1].clamp_min(1)).float() for o, acc in sums.items()}
+
+
+def _losses(a, rec: dict, rho: torch.Tensor) -> torch.Tensor:
+    """The term of each of the 5 poses over the pixels ``--pixels`` gives it. -> (5,)."""
+    out, K, eta = rec["out"], rec["K"], rec["eta"]
+    n, R = K.shape[0], a.roi
+    rho = rho.expand(n, R, R)
+    maps = (rec["phi"].expand(n, R, R), rho, out.normals_cam, K, eta)
+    valid = rec["valid"]
+    if a.pixels == "visible":
+        err, ok = physics_dop_error(rho, out.normals_cam, K, eta)
+        penalty = rho if a.miss_penalty == "rho" else torch.full_like(rho, float(a.miss_penalty))
+        err = torch.where(out.interior & ok, err, penalty)
+        return (err * valid).flatten(1).sum(1) / valid.sum().clamp_min(1)
+    if a.pixels == "common":
+        common = out.interior.all(0, keepdim=True).expand_as(out.interior)
+        return _term(a.term, *maps, common & valid)
+    interior = out.interior[:1].expand_as(out.interior) if a.pixels == "gt" else out.interior
+    return _term(a.term, *maps, interior & rec["region"])
 
 
 def main() -> None:
@@ -82,9 +243,10 @@ def main() -> None:
     ap.add_argument(
         "--pixels",
         default="own",
-        choices=["own", "gt", "visible", "common"],
-        help="own: each pose's own rendered interior (what fine-tuning sees); gt: the GT pose's, for all; "
-        "visible: the instance's visible mask for all, a pixel the pose's render misses costing "
+        choices=["own", "keep", "gt", "visible", "common"],
+        help="own: each pose's own rendered interior inside the visible mask (what fine-tuning sees); "
+        "keep: each pose's rendered interior where no other instance is in front; gt: the GT pose's, for "
+        "all; visible: the instance's visible mask for all, a pixel the pose's render misses costing "
         "--miss-penalty; common: the pixels every pose's render covers (the normals alone decide)",
     )
     ap.add_argument(
@@ -96,13 +258,18 @@ def main() -> None:
     ap.add_argument(
         "--term", default="dolp", choices=["dolp", "aolp"], help="dolp: L_physics; aolp: the AoLP term"
     )
+    ap.add_argument(
+        "--dolp", default="measured", choices=DOLP_KINDS, help="replace the measured DoLP (module docstring)"
+    )
     ap.add_argument("--erode", type=int, default=0, help="shrink the visible mask by N pixels first")
     ap.add_argument("--max-instances", type=int, default=0, help="stop after this many (0 = all)")
     ap.add_argument("--smooth", type=int, default=1, help="average the Stokes over N x N before the DoLP")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.term == "aolp" and a.pixels == "visible":
-        ap.error("--term aolp: --pixels visible charges misses in DoLP units; use own, gt or common")
+        ap.error("--term aolp: --pixels visible charges misses in DoLP units; use own, keep, gt or common")
+    if a.erode and a.pixels == "keep":
+        ap.error("--erode shrinks the visible mask, which --pixels keep does not use")
     if a.threads:
         torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
@@ -110,53 +277,24 @@ def main() -> None:
                      source=a.source)  # fmt: skip
     infos, names = ds.models_info, {o: v["name"] for o, v in ds.reader.objects().items()}
     renderers = {o: DiffRenderer(*load_render_mesh(a.data, o), spp=a.spp) for o in ds.obj_ids}
-    rng = np.random.default_rng(0)
+    recs = list(_instances(a, ds, renderers, infos, np.random.default_rng(0)))
+    means = _zenith_means(recs) if a.dolp in ("zenith-mean", "debiased") else {}
+    gen = torch.Generator().manual_seed(0)
     wins: dict[tuple[str, str], list[bool]] = {}
-    done = 0
-    for raw in build_loader(ds, 8, shuffle=False, seed=0, epoch=0):
-        if a.max_instances and done >= a.max_instances:
-            break
-        done += len(raw["obj_id"])
-        b = assemble_inputs(raw, "polrgb+phyn", "cpu", with_priors=False)
-        for i in range(len(b["obj_id"])):
-            oid = int(b["obj_id"][i])
-            R = b["R_cam_obj"][i].double().numpy()
-            t = b["t_cam_obj_m"][i].double().numpy()
-            cont = infos[oid].get("symmetries_continuous") or []
-            sym_axis = np.asarray(cont[0]["axis"], float) if cont else None
-            poses = [("gt", R, np.zeros(3)), *perturbations(R, sym_axis, rng)]
-            Rs = torch.tensor(np.stack([p[1] for p in poses]), dtype=torch.float32)
-            ts = torch.tensor(np.stack([t + p[2] for p in poses]) * 1e3, dtype=torch.float32)
-            n = len(poses)
-            K = b["K_crop"][i : i + 1].expand(n, 3, 3)
-            out = renderers[oid].render(Rs, ts, K, (a.roi, a.roi), seed=0)
-            visible = F.interpolate(b["mask_visib"][i : i + 1], size=(a.roi, a.roi), mode="nearest")[0, 0] > 0
-            rho = measured_dolp(b["stokes"][i : i + 1], a.smooth)[0].expand(n, a.roi, a.roi)
-            phi = measured_aolp(b["aolp"][i : i + 1])[0].expand(n, a.roi, a.roi)  # what finetune reads
-            eta = float(b["prior_eta"][i])
-            maps = (phi, rho, out.normals_cam, K, eta)
-            valid = visible & (b["valid_in"][i, 0] > 0)
-            if a.erode:  # keep pixels whose (2 erode + 1)^2 neighbourhood is all valid
-                k = 2 * a.erode + 1
-                valid = F.max_pool2d((~valid).float()[None, None], k, stride=1, padding=a.erode)[0, 0] == 0
-            if a.pixels == "visible":
-                err, ok = physics_dop_error(rho, out.normals_cam, K, float(b["prior_eta"][i]))
-                penalty = rho if a.miss_penalty == "rho" else torch.full_like(rho, float(a.miss_penalty))
-                err = torch.where(out.interior & ok, err, penalty)
-                L = (err * valid).flatten(1).sum(1) / valid.sum().clamp_min(1)
-            elif a.pixels == "common":
-                common = out.interior.all(0, keepdim=True).expand_as(out.interior)
-                L = _term(a.term, *maps, common & valid)
-            else:
-                interior = out.interior if a.pixels == "own" else out.interior[:1].expand_as(out.interior)
-                L = _term(a.term, *maps, interior & valid)
-            for (kind, _, _), l in zip(poses[1:], L[1:].tolist(), strict=True):
-                wins.setdefault((names[oid], kind), []).append(float(L[0]) < l)
+    for r in recs:
+        rho = r["rho"]
+        if a.dolp != "measured":
+            rho_d, inside, zb = _object_pixels(r)
+            rho = replace_dolp(a.dolp, rho, rho_d, inside, zb, means.get(r["oid"]), gen)
+        L = _losses(a, r, rho)
+        for kind, l in zip(r["kinds"], L[1:].tolist(), strict=True):
+            wins.setdefault((names[r["oid"]], kind), []).append(float(L[0]) < l)
+    done = len(recs)
     rows = {}
     label = "L_physics" if a.term == "dolp" else "the AoLP term"
     print(f"{label} at the GT pose lower than perturbed ({a.data}, {a.split}, source {a.source}, "
-          f"visib_fract >= 0.5, {done} of {len(ds)} instances, pixels {a.pixels}, smooth {a.smooth}, "
-          f"{time.perf_counter() - t0:.0f} s)")  # fmt: skip
+          f"visib_fract >= 0.5, {done} of {len(ds)} instances, pixels {a.pixels}, DoLP {a.dolp}, "
+          f"smooth {a.smooth}, {time.perf_counter() - t0:.0f} s)")  # fmt: skip
     print(f"  {'object':10s} {'rot 5 deg':>14s} {'trans 10 mm':>14s}")
     for name in sorted({k[0] for k in wins}):
         cells = []
@@ -172,7 +310,9 @@ def main() -> None:
     share = float(np.mean(allw)) if allw else float("nan")
     print(f"  all pairs: {100 * share:.1f} % of {len(allw)} (target >= 90 %)")
     if a.json:
-        a.json.write_text(json.dumps({"objects": rows, "all": share, "pairs": len(allw)}, indent=2) + "\n")
+        settings = {k: getattr(a, k) for k in ("source", "pixels", "term", "dolp", "roi", "smooth", "erode")}
+        doc = {"objects": rows, "all": share, "pairs": len(allw), "settings": settings}
+        a.json.write_text(json.dumps(doc, indent=2) + "\n")
 
 
 if __name__ == "__main__":
