@@ -53,8 +53,11 @@ lock: setup
 # SENSOR_CAMERA=DIR|YAML: half the training frames seen through a target camera model first (pretrain
 # --sensor 0.5 --sensor-camera DIR|YAML: a dataset with raw/ mosaics, or the scene config that renders
 # one, e.g. SENSOR_CAMERA=scenes/capture_like_cpu.yaml for the teacher of make selfsup-cpu; docs/selfsup.md).
+# TEACHER_SCORE=0: stop after pretrain (no predict / evaluate of the test split; make selfsup-cpu's own
+# teacher, which Table 3 scores on the captures; a later run with the default 1 resumes and scores it).
 OUT        ?=
 SENSOR_CAMERA ?=
+TEACHER_SCORE ?= 1
 MODALITY   ?= polrgb+phyn
 NORMALS    ?= 1
 SEED       ?= 0
@@ -73,6 +76,8 @@ teacher-cpu: setup
 	stage generate "$$p6d" generate scenes/teacher_cpu.yaml --out "$$out/data"; \
 	resume=; [ -f "$$out/run/checkpoints/last.pt" ] && resume=--resume; \
 	stage pretrain "$$p6d" pretrain --data "$$out/data" --out "$$out/run" $(TEACHER_FLAGS) $$resume; \
+	if [ "$(TEACHER_SCORE)" = 0 ]; then \
+	  echo "teacher-cpu: all stages took $$(( $$(date +%s) - t_all )) s; not scored (TEACHER_SCORE=0)"; exit 0; fi; \
 	stage predict "$$p6d" predict --checkpoint "$$out/run/checkpoints/best.pt" --data "$$out/data" \
 	  --split test --gt-boxes --translation $(or $(TRANSLATION),box) --rotation $(ROTATION) --out "$$out/results_test.csv"; \
 	stage evaluate "$$p6d" evaluate --data "$$out/data" --split test --results "$$out/results_test.csv" \
@@ -86,7 +91,7 @@ teacher-cpu: setup
 # capture test split with all four and print Table 3 ($(OUT)/table3.json). TEACHER=TDIR: the OUT of a
 # finished `make teacher-cpu` (read only; the measured Table 3 used `make teacher-cpu
 # SENSOR_CAMERA=scenes/capture_like_cpu.yaml`); without it one runs into $(OUT)/teacher first, with
-# SENSOR_CAMERA=$(CAPTURE_CONFIG). Reruns resume.
+# SENSOR_CAMERA=$(CAPTURE_CONFIG) TEACHER_SCORE=0 (trained, not scored on its own test split). Reruns resume.
 # CAPTURE_CONFIG: another target domain; STUDENT_FLAGS: extra flags of the lower and upper bounds'
 # pretrain (the upper bound starts from the lower one, so model flags must be the same; its length
 # stays FT_STEPS); LOWER_FLAGS: extra flags of the lower bound's pretrain only (default "--sensor 0.5
@@ -132,7 +137,7 @@ selfsup-cpu: setup
 	  echo "selfsup-cpu: $$out was fine-tuned with TRAIN_BOXES=$$prev; use another OUT"; exit 2; fi; \
 	mkdir -p "$$out"; echo "$(TRAIN_BOXES)" > "$$out/train_boxes"; \
 	if [ -z "$$teacher" ]; then stage teacher $(MAKE) --no-print-directory teacher-cpu OUT="$$out/teacher" \
-	  SENSOR_CAMERA=$(CAPTURE_CONFIG); \
+	  SENSOR_CAMERA=$(CAPTURE_CONFIG) TEACHER_SCORE=0; \
 	  teacher="$$out/teacher"; fi; \
 	tckpt="$$teacher/run/checkpoints/best.pt"; \
 	[ -f "$$tckpt" ] || { echo "selfsup-cpu: $$tckpt: no teacher (run make teacher-cpu OUT=$$teacher)"; exit 2; }; \
