@@ -163,7 +163,8 @@ selfsup-cpu: setup
 	    --data "$$out/capture" --split train --detections "$$dtrain" --source raw \
 	    --steps $(FT_STEPS) --set finetune.average_last=$(AVERAGE_LAST) $(FT_FLAGS) --set "$${a#*:}" --out "$$out/student_$$row" $$(resume "$$out/student_$$row"); \
 	  abl="$$abl $$row"; done; fi; \
-	pick() { [ "$(AVERAGE_LAST)" != 0 ] && [ -f "$$out/student_$$1/checkpoints/average.pt" ] && echo average.pt || echo best.pt; }; \
+	pick() { awk 'BEGIN { exit !($(AVERAGE_LAST) > 0) }' && [ -f "$$out/student_$$1/checkpoints/average.pt" ] \
+	  && echo average.pt || echo best.pt; }; \
 	sck=$$(pick selfsup); \
 	for m in teacher lower selfsup upper $$abl; do \
 	  case $$m in teacher) ck="$$tckpt";; lower|upper) ck="$$out/student_$$m/checkpoints/best.pt";; \
