@@ -61,6 +61,8 @@ from training.selfsup import (
 )
 
 KINDS = ("rot5deg", "trans10mm")
+DOLP_KINDS = ("measured", "model", "shuffled", "zenith-mean", "debiased")
+ZENITH_BIN_DEG = 6.0
 
 
 def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
@@ -83,10 +85,6 @@ def perturbations(R: np.ndarray, sym_axis_obj: np.ndarray | None, rng: np.random
         d = rng.normal(size=3)
         out.append(("trans10mm", R, 0.01 * d / np.linalg.norm(d)))
     return out
-
-
-DOLP_KINDS = ("measured", "model", "shuffled", "zenith-mean", "debiased")
-ZENITH_BIN_DEG = 6.0
 
 
 def zenith_bins(normals_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
