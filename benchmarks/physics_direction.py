@@ -11,7 +11,8 @@ teacher's mask in fine-tuning), with signal; the measured DoLP comes from ``--so
 mosaics, as captures give it).
 
     python benchmarks/physics_direction.py DATA [--split test] [--source raw] [--roi 64]
-        [--pixels own|keep|gt|visible|common] [--erode N] [--miss-penalty rho|X] [--term dolp|aolp]
+        [--pixels own|keep|gt|visible|common] [--erode N] [--miss-penalty rho|X]
+        [--term dolp|aolp|dolp-oracle|linpol-oracle]
         [--dolp measured|model|shuffled|zenith-mean|debiased] [--max-instances N] [--json OUT]
 
 ``--pixels`` separates what decides the comparison: ``own`` is the specified loss; ``keep`` is the
@@ -31,6 +32,16 @@ permuted over its pixels (noise of the measured size, no systematic or spatial s
 instances: the model's systematic deviation alone, no noise); ``debiased``, rho_d plus the measured
 DoLP minus that mean (the measured residuals with their spatial structure, the systematic deviation
 removed).
+
+The two oracle terms ask whether any model of the DoLP as a function of the zenith angle could do
+better than the pure rho_d / rho_s pair with the prior eta. Each object's curve is fitted to the very
+instances it is scored on (their GT poses' object pixels, 6 deg zenith bins), so it is an optimistic
+bound, not a loss ``finetune`` has: ``dolp-oracle`` predicts the object's mean measured DoLP at each
+pixel's zenith (per-pixel error |rho - c(theta)|); ``linpol-oracle`` predicts the linear polarisation
+c(theta) (cos 2 phi_d, sin 2 phi_d), c the mean of rho cos 2(phi - phi_d) (``linpol_along``: positive
+polarised as diffuse reflection, negative as specular), so any mixture of the two lobes that depends on
+the zenith is inside it, the measured AoLP included (error: the distance of (rho cos 2 phi, rho sin 2
+phi) to the prediction).
 """
 
 from __future__ import annotations
@@ -62,6 +73,7 @@ from training.selfsup import (
 
 KINDS = ("rot5deg", "trans10mm")
 DOLP_KINDS = ("measured", "model", "shuffled", "zenith-mean", "debiased")
+ORACLE_TERMS = ("dolp-oracle", "linpol-oracle")
 ZENITH_BIN_DEG = 6.0
 
 
@@ -191,32 +203,64 @@ def _instances(a, ds, renderers, infos, rng):
 
 
 def _object_pixels(rec: dict):
-    """The GT pose's rho_d, its object pixels (rendered interior, visible, model-valid) and zenith
-    bins. -> 3 x (R, R)."""
+    """The GT pose's rho_d and diffuse AoLP, its object pixels (rendered interior, visible,
+    model-valid) and zenith bins. -> 4 x (R, R)."""
     out = rec["out"]
     pred, ok = predicted_polarisation(out.normals_cam[:1], rec["K"][:1], rec["eta"])
     inside = out.interior[0] & rec["valid"] & ok[0]
-    return pred.rho_d[0], inside, zenith_bins(out.normals_cam[0], rec["K"][0])
+    return pred.rho_d[0], pred.aolp_d[0], inside, zenith_bins(out.normals_cam[0], rec["K"][0])
 
 
-def _zenith_means(recs: list[dict]) -> dict[int, torch.Tensor]:
-    """Each object's mean measured DoLP per zenith bin over its instances' object pixels. -> {oid: (Z,)}."""
+def linpol_along(rho: torch.Tensor, phi: torch.Tensor, aolp_d: torch.Tensor) -> torch.Tensor:
+    """The measured linear polarisation projected on the diffuse orientation: rho cos 2(phi - phi_d),
+    positive where it is polarised as diffuse reflection, negative as specular (phi_s = phi_d + pi/2).
+    Shape: all (...) -> (...)."""
+    return rho * torch.cos(2.0 * (phi - aolp_d))
+
+
+def _zenith_means(recs: list[dict], value: str = "dolp") -> dict[int, torch.Tensor]:
+    """Each object's mean per zenith bin over its instances' object pixels of the measured DoLP
+    (``value="dolp"``) or of ``linpol_along`` the GT pose's diffuse AoLP (``"linpol"``). -> {oid: (Z,)}."""
     Z = int(90 / ZENITH_BIN_DEG)
     sums: dict[int, torch.Tensor] = {}
     for r in recs:
-        _, inside, zb = _object_pixels(r)
+        _, aolp_d, inside, zb = _object_pixels(r)
+        v = r["rho"] if value == "dolp" else linpol_along(r["rho"], r["phi"], aolp_d)
         acc = sums.setdefault(r["oid"], torch.zeros(2, Z, dtype=torch.float64))
-        acc[0].index_add_(0, zb[inside], r["rho"][inside].double())
+        acc[0].index_add_(0, zb[inside], v[inside].double())
         acc[1].index_add_(0, zb[inside], torch.ones(int(inside.sum()), dtype=torch.float64))
     return {o: (acc[0] / acc[1].clamp_min(1)).float() for o, acc in sums.items()}
 
 
-def _losses(a, rec: dict, rho: torch.Tensor) -> torch.Tensor:
-    """The term of each of the 5 poses over the pixels ``--pixels`` gives it. -> (5,)."""
+def oracle_error(term: str, rho, phi, aolp_d, curve_px) -> torch.Tensor:
+    """Per pixel error of an oracle term (``ORACLE_TERMS``; the module docstring), given the object's
+    curve read at each pixel's zenith bin: ``dolp-oracle`` |rho - c|; ``linpol-oracle`` the distance
+    of the measured (rho cos 2phi, rho sin 2phi) to c (cos 2phi_d, sin 2phi_d).
+    Shape: all (...) -> (...)."""
+    if term == "dolp-oracle":
+        return (rho - curve_px).abs()
+    dq = rho * torch.cos(2.0 * phi) - curve_px * torch.cos(2.0 * aolp_d)
+    du = rho * torch.sin(2.0 * phi) - curve_px * torch.sin(2.0 * aolp_d)
+    return torch.sqrt(dq * dq + du * du)
+
+
+def _oracle_term(a, rec: dict, rho, phi, use, curve: torch.Tensor) -> torch.Tensor:
+    """Per pose: the oracle term over ``use`` (and where the model is valid). -> (n,)."""
+    out, K = rec["out"], rec["K"]
+    pred, ok = predicted_polarisation(out.normals_cam, K, rec["eta"])
+    zb = torch.stack([zenith_bins(out.normals_cam[k], K[k]) for k in range(K.shape[0])])
+    err = oracle_error(a.term, rho, phi, pred.aolp_d, curve[zb])
+    w = (use & ok).to(err.dtype)
+    return (err * w).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1)
+
+
+def _losses(a, rec: dict, rho: torch.Tensor, curve: torch.Tensor | None = None) -> torch.Tensor:
+    """The term of each of the 5 poses over the pixels ``--pixels`` gives it (``curve``: the object's
+    oracle curve, for ``ORACLE_TERMS``). -> (5,)."""
     out, K, eta = rec["out"], rec["K"], rec["eta"]
     n, R = K.shape[0], a.roi
     rho = rho.expand(n, R, R)
-    maps = (rec["phi"].expand(n, R, R), rho, out.normals_cam, K, eta)
+    phi = rec["phi"].expand(n, R, R)
     valid = rec["valid"]
     if a.pixels == "visible":
         err, ok = physics_dop_error(rho, out.normals_cam, K, eta)
@@ -224,10 +268,13 @@ def _losses(a, rec: dict, rho: torch.Tensor) -> torch.Tensor:
         err = torch.where(out.interior & ok, err, penalty)
         return (err * valid).flatten(1).sum(1) / valid.sum().clamp_min(1)
     if a.pixels == "common":
-        common = out.interior.all(0, keepdim=True).expand_as(out.interior)
-        return _term(a.term, *maps, common & valid)
-    interior = out.interior[:1].expand_as(out.interior) if a.pixels == "gt" else out.interior
-    return _term(a.term, *maps, interior & rec["region"])
+        use = out.interior.all(0, keepdim=True).expand_as(out.interior) & valid
+    else:
+        interior = out.interior[:1].expand_as(out.interior) if a.pixels == "gt" else out.interior
+        use = interior & rec["region"]
+    if a.term in ORACLE_TERMS:
+        return _oracle_term(a, rec, rho, phi, use, curve)
+    return _term(a.term, phi, rho, out.normals_cam, K, eta, use)
 
 
 def main() -> None:
@@ -254,7 +301,11 @@ def main() -> None:
         "prediction, |rho - 0|) or a number",
     )
     ap.add_argument(
-        "--term", default="dolp", choices=["dolp", "aolp"], help="dolp: L_physics; aolp: the AoLP term"
+        "--term",
+        default="dolp",
+        choices=["dolp", "aolp", *ORACLE_TERMS],
+        help="dolp: L_physics; aolp: the AoLP term; dolp-oracle / linpol-oracle: the object's measured "
+        "curve per zenith bin as the model (module docstring)",
     )
     ap.add_argument(
         "--dolp", default="measured", choices=DOLP_KINDS, help="replace the measured DoLP (module docstring)"
@@ -266,6 +317,9 @@ def main() -> None:
     a = ap.parse_args()
     if a.term == "aolp" and a.pixels == "visible":
         ap.error("--term aolp: --pixels visible charges misses in DoLP units; use own, keep, gt or common")
+    if a.term in ORACLE_TERMS and (a.pixels == "visible" or a.dolp != "measured"):
+        ap.error(f"--term {a.term}: the oracle curve is fitted to the measured DoLP; use --dolp measured and "
+                 "--pixels own, keep, gt or common")  # fmt: skip
     if a.erode and a.pixels == "keep":
         ap.error("--erode shrinks the visible mask, which --pixels keep does not use")
     if a.threads:
@@ -277,19 +331,21 @@ def main() -> None:
     renderers = {o: DiffRenderer(*load_render_mesh(a.data, o), spp=a.spp) for o in ds.obj_ids}
     recs = list(_instances(a, ds, renderers, infos, np.random.default_rng(0)))
     means = _zenith_means(recs) if a.dolp in ("zenith-mean", "debiased") else {}
+    if a.term in ORACLE_TERMS:
+        means = _zenith_means(recs, "dolp" if a.term == "dolp-oracle" else "linpol")
     gen = torch.Generator().manual_seed(0)
     wins: dict[tuple[str, str], list[bool]] = {}
     for r in recs:
         rho = r["rho"]
         if a.dolp != "measured":
-            rho_d, inside, zb = _object_pixels(r)
+            rho_d, _, inside, zb = _object_pixels(r)
             rho = replace_dolp(a.dolp, rho, rho_d, inside, zb, means.get(r["oid"]), gen)
-        L = _losses(a, r, rho)
+        L = _losses(a, r, rho, means.get(r["oid"]))
         for kind, l in zip(r["kinds"], L[1:].tolist(), strict=True):
             wins.setdefault((names[r["oid"]], kind), []).append(float(L[0]) < l)
     done = len(recs)
     rows = {}
-    label = "L_physics" if a.term == "dolp" else "the AoLP term"
+    label = {"dolp": "L_physics", "aolp": "the AoLP term"}.get(a.term, f"the {a.term} term")
     print(f"{label} at the GT pose lower than perturbed ({a.data}, {a.split}, source {a.source}, "
           f"visib_fract >= 0.5, {done} of {len(ds)} instances, pixels {a.pixels}, DoLP {a.dolp}, "
           f"smooth {a.smooth}, {time.perf_counter() - t0:.0f} s)")  # fmt: skip

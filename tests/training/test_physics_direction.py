@@ -102,11 +102,36 @@ def test_object_pixels_and_zenith_means():
     every, left = slice(0, 3), slice(0, 1)
     recs = [_record(1, 45.0, 0.2, every), _record(1, 45.0, 0.4, every), _record(1, 45.0, 0.9, left),
             _record(2, 10.0, 0.1, every)]  # fmt: skip
-    rho_d, inside, zb = pd._object_pixels(recs[0])
+    rho_d, aolp_d, inside, zb = pd._object_pixels(recs[0])
     ref = inverse_model(_tilted(45.0)[None], torch.tensor(1.5).reshape(1, 1, 1), K=K[None])
-    assert torch.allclose(rho_d, ref.rho_d[0])
+    assert torch.allclose(rho_d, ref.rho_d[0]) and torch.allclose(aolp_d, ref.aolp_d[0])
     assert inside.sum() == 1 and bool(inside[1, 1]) and int(zb[1, 1]) == 7
     means = pd._zenith_means(recs)
     # object 1, bin 7: the mean of the two instances whose centre pixel is visible (the third's is not)
     assert means[1][7] == pytest.approx(0.3) and means[1].count_nonzero() == 1
     assert means[2][1] == pytest.approx(0.1) and means[2].count_nonzero() == 1
+
+
+def test_linpol_along_the_diffuse_orientation():
+    rho, aolp_d = torch.tensor([0.3, 0.3, 0.3]), torch.tensor([0.4, 0.4, 0.4])
+    phi = aolp_d + torch.tensor([0.0, math.pi / 2, math.pi / 4])  # diffuse, specular, between
+    assert torch.allclose(pd.linpol_along(rho, phi, aolp_d), torch.tensor([0.3, -0.3, 0.0]), atol=1e-6)
+
+
+def test_oracle_error_closed_forms():
+    rho, c, aolp_d = torch.full((3,), 0.3), torch.full((3,), 0.1), torch.full((3,), 1.2)
+    phi = aolp_d + torch.tensor([0.0, math.pi / 2, math.pi / 4])
+    assert torch.allclose(pd.oracle_error("dolp-oracle", rho, phi, aolp_d, c), torch.full((3,), 0.2))
+    # the linear polarisation (rho cos 2phi, rho sin 2phi) against c along the diffuse orientation:
+    # parallel |rho - c|, crossed rho + c, at 45 deg sqrt(rho^2 + c^2)
+    ref = torch.tensor([0.2, 0.4, math.sqrt(0.1)])
+    assert torch.allclose(pd.oracle_error("linpol-oracle", rho, phi, aolp_d, c), ref, atol=1e-6)
+
+
+def test_linpol_zenith_means_sign_follows_the_orientation():
+    ref = inverse_model(_tilted(45.0)[None], torch.tensor(1.5).reshape(1, 1, 1), K=K[None])
+    recs = [_record(1, 45.0, 0.2, slice(0, 3)), _record(1, 45.0, 0.4, slice(0, 3))]
+    recs[0]["phi"] = ref.aolp_d[0]  # polarised as diffuse reflection: +0.2
+    recs[1]["phi"] = ref.aolp_d[0] + math.pi / 2  # as specular: -0.4
+    means = pd._zenith_means(recs, "linpol")
+    assert means[1][7] == pytest.approx(-0.1, abs=1e-6) and means[1].count_nonzero() == 1
