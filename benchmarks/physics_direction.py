@@ -63,6 +63,7 @@ from training.diffrender import DiffRenderer
 from training.finetune import load_render_mesh
 from training.modalities import assemble_inputs
 from training.selfsup import (
+    masked_mean,
     measured_aolp,
     measured_dolp,
     physics_aolp,
@@ -249,9 +250,7 @@ def _oracle_term(a, rec: dict, rho, phi, use, curve: torch.Tensor) -> torch.Tens
     out, K = rec["out"], rec["K"]
     pred, ok = predicted_polarisation(out.normals_cam, K, rec["eta"])
     zb = torch.stack([zenith_bins(out.normals_cam[k], K[k]) for k in range(K.shape[0])])
-    err = oracle_error(a.term, rho, phi, pred.aolp_d, curve[zb])
-    w = (use & ok).to(err.dtype)
-    return (err * w).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1)
+    return masked_mean(oracle_error(a.term, rho, phi, pred.aolp_d, curve[zb]), use & ok)
 
 
 def _losses(a, rec: dict, rho: torch.Tensor, curve: torch.Tensor | None = None) -> torch.Tensor:
@@ -266,7 +265,7 @@ def _losses(a, rec: dict, rho: torch.Tensor, curve: torch.Tensor | None = None) 
         err, ok = physics_dop_error(rho, out.normals_cam, K, eta)
         penalty = rho if a.miss_penalty == "rho" else torch.full_like(rho, float(a.miss_penalty))
         err = torch.where(out.interior & ok, err, penalty)
-        return (err * valid).flatten(1).sum(1) / valid.sum().clamp_min(1)
+        return masked_mean(err, valid.expand_as(err))
     if a.pixels == "common":
         use = out.interior.all(0, keepdim=True).expand_as(out.interior) & valid
     else:
@@ -330,9 +329,10 @@ def main() -> None:
     infos, names = ds.models_info, {o: v["name"] for o, v in ds.reader.objects().items()}
     renderers = {o: DiffRenderer(*load_render_mesh(a.data, o), spp=a.spp) for o in ds.obj_ids}
     recs = list(_instances(a, ds, renderers, infos, np.random.default_rng(0)))
-    means = _zenith_means(recs) if a.dolp in ("zenith-mean", "debiased") else {}
-    if a.term in ORACLE_TERMS:
+    if a.term in ORACLE_TERMS:  # the curve each object is scored against
         means = _zenith_means(recs, "dolp" if a.term == "dolp-oracle" else "linpol")
+    else:  # the per-zenith mean that --dolp zenith-mean / debiased put in
+        means = _zenith_means(recs) if a.dolp in ("zenith-mean", "debiased") else {}
     gen = torch.Generator().manual_seed(0)
     wins: dict[tuple[str, str], list[bool]] = {}
     for r in recs:

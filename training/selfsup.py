@@ -112,7 +112,7 @@ def self_consistency_weight(iou: torch.Tensor, lo: float, hi: float) -> torch.Te
     return ((iou - lo) / (hi - lo)).clamp(0.0, 1.0)
 
 
-def _masked_mean(err: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+def masked_mean(err: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """Per-sample weighted mean over pixels; 0 (attached) where no pixel counts. (B, H, W) x2 -> (B,)."""
     w = w.to(err.dtype)
     return (err * w).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1.0)
@@ -120,7 +120,7 @@ def _masked_mean(err: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 def mask_agreement(rendered: torch.Tensor, teacher_mask: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     """mean |rendered - teacher| over the ``keep`` pixels. Shape: (B, H, W) x3 -> (B,)."""
-    return _masked_mean((rendered - teacher_mask.to(rendered.dtype)).abs(), keep)
+    return masked_mean((rendered - teacher_mask.to(rendered.dtype)).abs(), keep)
 
 
 def normal_agreement(n_rendered: torch.Tensor, n_teacher: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
@@ -128,7 +128,7 @@ def normal_agreement(n_rendered: torch.Tensor, n_teacher: torch.Tensor, use: tor
 
     Shape: (B, H, W, 3) x2, (B, H, W) -> (B,)."""
     cos = (n_rendered * n_teacher.to(n_rendered.dtype)).sum(-1)
-    return _masked_mean(1.0 - cos, use)
+    return masked_mean(1.0 - cos, use)
 
 
 def _per_sample(eta, dt, device) -> torch.Tensor:
@@ -166,7 +166,7 @@ def physics_dop(
     already computed.
     """
     err, ok = physics_dop_error(rho, normals_cam, K_crop, eta, predicted)
-    return _masked_mean(err, use & ok)
+    return masked_mean(err, use & ok)
 
 
 def physics_dop_error(rho, normals_cam, K_crop, eta, predicted=None) -> tuple[torch.Tensor, torch.Tensor]:
